@@ -1,0 +1,30 @@
+"""hvla: malfunction-aware (health-conditioned) VLA policies on degraded robot arms."""
+
+from hvla.health import JOINT_NAMES, NUM_JOINTS, health_from_weakness, validate_health
+from hvla.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_DIM,
+    CAMERAS,
+    CHUNK_SIZE,
+    HEALTH_KEY,
+    INSTRUCTION_KEY,
+    STATE_DIM,
+    STATE_KEY,
+    image_key,
+)
+
+__all__ = [
+    "ACTION_CHUNK_KEY",
+    "ACTION_DIM",
+    "CAMERAS",
+    "CHUNK_SIZE",
+    "HEALTH_KEY",
+    "INSTRUCTION_KEY",
+    "JOINT_NAMES",
+    "NUM_JOINTS",
+    "STATE_DIM",
+    "STATE_KEY",
+    "health_from_weakness",
+    "image_key",
+    "validate_health",
+]

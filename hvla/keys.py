@@ -1,0 +1,46 @@
+"""TensorDict keys and sizes shared by envs, data, modules and objectives.
+
+The layout is TorchRL's canonical VLA schema (``torchrl.data.vla``) plus the
+per-joint health vector at ``("observation", "health")``.
+"""
+
+from tensordict.utils import NestedKey
+from torchrl.data.vla import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    STATE_KEY,
+)
+
+HEALTH_KEY: NestedKey = ("observation", "health")
+#: Camera names, in the order models and datasets use them.
+CAMERAS: tuple[str, ...] = ("agentview", "wrist")
+#: eef position (3), eef axis-angle (3), gripper finger qpos (2), as LIBERO.
+STATE_DIM = 8
+#: eef delta position (3), eef delta axis-angle (3), gripper (-1 open, +1 close).
+ACTION_DIM = 7
+#: Actions predicted per policy query (executed open-loop).
+CHUNK_SIZE = 8
+
+
+def image_key(camera: str) -> NestedKey:
+    """Key of one camera's uint8 [3, H, W] image."""
+    return (*IMAGE_KEY, camera)
+
+
+__all__ = [
+    "ACTION_CHUNK_KEY",
+    "ACTION_DIM",
+    "ACTION_IS_PAD_KEY",
+    "ACTION_KEY",
+    "CAMERAS",
+    "CHUNK_SIZE",
+    "HEALTH_KEY",
+    "IMAGE_KEY",
+    "INSTRUCTION_KEY",
+    "STATE_DIM",
+    "STATE_KEY",
+    "image_key",
+]
