@@ -1,5 +1,11 @@
 """hvla: malfunction-aware (health-conditioned) VLA policies on degraded robot arms."""
 
+import os
+
+# Headless by default: MuJoCo picks its OpenGL backend when it is first imported.
+# Set MUJOCO_GL=glfw (or osmesa) before importing hvla to override.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from hvla.health import JOINT_NAMES, NUM_JOINTS, health_from_weakness, validate_health
 from hvla.keys import (
     ACTION_CHUNK_KEY,

@@ -1,0 +1,217 @@
+"""The simulation core shared by the TorchRL and gymnasium envs: physics, health, control, success, cameras.
+
+Plain numpy in, numpy out. One policy step (20 Hz) runs ``physics_steps_per_action`` MuJoCo steps
+(500 Hz); the operational-space controller recomputes torques every ``physics_steps_per_control``
+physics steps and holds them in between (zero-order hold).
+"""
+
+import warnings
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hvla.envs.controller import OperationalSpaceController
+from hvla.envs.scene import (
+    BOWLS,
+    FINGER_OPEN,
+    FIXTURES,
+    PANDA_HOME_QPOS,
+    PANDA_JOINT_LIMITS,
+    PANDA_TORQUE_LIMITS,
+    PLATE_HEIGHT,
+    scene_xml,
+)
+from hvla.envs.tasks import NUM_TASKS, TASKS, load_init_states
+from hvla.health import NUM_JOINTS, validate_health
+from hvla.keys import ACTION_DIM, CAMERAS
+
+#: Action scaling of LIBERO's OSC_POSE: metres and radians per unit action.
+POSITION_SCALE = 0.05
+ROTATION_SCALE = 0.5
+#: On-plate predicate: the bowl touches the plate, stands above it, within this xy distance of its centre.
+ON_PLATE_XY_TOLERANCE = 0.05
+#: MuJoCo warnings that mean the simulation state can no longer be trusted.
+_BLOW_UP_WARNINGS = {
+    w: int(getattr(mujoco.mjtWarning, w))
+    for w in ("mjWARN_BADQACC", "mjWARN_BADQVEL", "mjWARN_BADQPOS", "mjWARN_BADCTRL")
+}
+TARGET_BOWL, DISTRACTOR_BOWL = BOWLS
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """What the simulation renders and how it splits time."""
+
+    image_size: int = 128
+    cameras: tuple[str, ...] = CAMERAS
+    physics_steps_per_action: int = 25
+    physics_steps_per_control: int = 5
+
+    def __post_init__(self) -> None:
+        unknown = set(self.cameras) - set(CAMERAS)
+        if unknown:
+            raise ValueError(f"unknown cameras {sorted(unknown)}; available: {CAMERAS}")
+        if self.physics_steps_per_action % self.physics_steps_per_control:
+            raise ValueError(
+                "physics_steps_per_action must be a multiple of physics_steps_per_control, got "
+                f"{self.physics_steps_per_action} and {self.physics_steps_per_control}"
+            )
+
+
+def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
+    """Axis-angle (angle in [0, pi]) of a MuJoCo (w, x, y, z) quaternion."""
+    w, xyz = quat[0], quat[1:]
+    if w < 0:
+        w, xyz = -w, -xyz
+    sin_half = np.linalg.norm(xyz)
+    if sin_half < 1e-9:
+        return np.zeros(3)
+    return xyz / sin_half * 2.0 * np.arctan2(sin_half, w)
+
+
+def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (axis times angle)."""
+    angle = np.linalg.norm(rotvec)
+    if angle < 1e-12:
+        return np.eye(3)
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, rotvec / angle, angle)
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
+def shrunk_joint_ranges(health: np.ndarray) -> np.ndarray:
+    """Joint ranges [q0 + h (lo - q0), q0 + h (hi - q0)]: each shrinks towards the home angle q0."""
+    home = np.asarray(PANDA_HOME_QPOS)
+    limits = np.asarray(PANDA_JOINT_LIMITS)
+    return home[:, None] + health[:, None] * (limits - home[:, None])
+
+
+class ArmSim:
+    """The degraded 7-DoF arm on one LIBERO-Spatial-like task."""
+
+    def __init__(self, config: SimConfig = SimConfig()) -> None:
+        self.config = config
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(config.image_size))
+        self.data = mujoco.MjData(self.model)
+        self.controller = OperationalSpaceController(
+            self.model, "tcp", np.asarray(PANDA_HOME_QPOS), np.asarray(PANDA_TORQUE_LIMITS)
+        )
+        self._gear = self.model.actuator_gainprm[:NUM_JOINTS, 0].copy()
+        self._tcp = self.model.site("tcp").id
+        self._mocap = [self.model.body(name).mocapid[0] for name in FIXTURES]
+        self._bowl_qpos = [self.model.joint(name).qposadr[0] for name in BOWLS]
+        self._target_body = self.model.body(TARGET_BOWL).id
+        self._plate_body = self.model.body("plate").id
+        self._finger_qpos = [self.model.joint(name).qposadr[0] for name in ("finger_left", "finger_right")]
+        self._renderer = (
+            mujoco.Renderer(self.model, config.image_size, config.image_size) if config.cameras else None
+        )
+        self.health = np.ones(NUM_JOINTS)
+        self.task_id = 0
+        self._goal_pos = np.zeros(3)
+        self._goal_mat = np.eye(3)
+
+    # -- health -----------------------------------------------------------------------------
+    def set_health(self, health: np.ndarray) -> None:
+        """Scale each motor's torque by h_j and shrink its range towards home (h_j = 0 locks it)."""
+        health = validate_health(health)
+        self.health = health
+        self.model.jnt_range[:NUM_JOINTS] = shrunk_joint_ranges(health)
+        self.model.actuator_gainprm[:NUM_JOINTS, 0] = self._gear * health
+
+    # -- episode ----------------------------------------------------------------------------
+    def reset(self, task_id: int, init_state_id: int, health: np.ndarray) -> None:
+        """Load a task's init state with the arm at home and the given health."""
+        if not 0 <= task_id < NUM_TASKS:
+            raise ValueError(f"task_id must be in 0..{NUM_TASKS - 1}, got {task_id}")
+        init_states = load_init_states()
+        count = init_states["fixtures"].shape[1]
+        if not 0 <= init_state_id < count:
+            raise ValueError(f"init_state_id must be in 0..{count - 1}, got {init_state_id}")
+        self.set_health(health)
+        self.task_id = task_id
+        mujoco.mj_resetData(self.model, self.data)
+        data = self.data
+        data.qpos[:NUM_JOINTS] = PANDA_HOME_QPOS
+        data.qpos[self._finger_qpos] = (FINGER_OPEN, -FINGER_OPEN)
+        data.ctrl[NUM_JOINTS:] = (FINGER_OPEN, -FINGER_OPEN)
+        for mocap, (x, y, yaw) in zip(self._mocap, init_states["fixtures"][task_id, init_state_id], strict=True):
+            data.mocap_pos[mocap] = (x, y, 0.0)
+            data.mocap_quat[mocap] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        for address, qpos in zip(self._bowl_qpos, init_states["bowls"][task_id, init_state_id], strict=True):
+            data.qpos[address : address + 7] = qpos
+        mujoco.mj_forward(self.model, data)
+
+    @property
+    def instruction(self) -> str:
+        return TASKS[self.task_id].instruction
+
+    def step(self, action: np.ndarray) -> bool:
+        """Apply one 7-D action in [-1, 1]; return False if the physics blew up (NaN state or MuJoCo warning)."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action.tolist()}")
+        action = np.clip(action, -1.0, 1.0)
+        data = self.data
+        # LIBERO's OSC_POSE: the goal is the current pose moved by the scaled delta (world frame).
+        self._goal_pos = data.site_xpos[self._tcp] + POSITION_SCALE * action[:3]
+        self._goal_mat = axis_angle_to_matrix(ROTATION_SCALE * action[3:6]) @ data.site_xmat[self._tcp].reshape(3, 3)
+        opening = FINGER_OPEN * (1.0 - action[6]) / 2.0
+        data.ctrl[NUM_JOINTS:] = (opening, -opening)
+        hold = self.config.physics_steps_per_control
+        for _ in range(self.config.physics_steps_per_action // hold):
+            data.ctrl[:NUM_JOINTS] = self.controller.torques(data, self._goal_pos, self._goal_mat)
+            mujoco.mj_step(self.model, data, nstep=hold)
+        return self._physics_ok()
+
+    def _physics_ok(self) -> bool:
+        counts = self.data.warning.number
+        bad = [name for name, index in _BLOW_UP_WARNINGS.items() if counts[index] > 0]
+        if bad or not np.all(np.isfinite(self.data.qpos)):
+            warnings.warn(f"physics blew up (warnings: {bad or 'NaN state'}); the episode is truncated", RuntimeWarning)
+            return False
+        return True
+
+    # -- observations -----------------------------------------------------------------------
+    def state(self) -> np.ndarray:
+        """8-D proprioception, as LIBERO: eef position, eef axis-angle, finger qpos."""
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, self.data.site_xmat[self._tcp])
+        return np.concatenate(
+            [self.data.site_xpos[self._tcp], quat_to_axis_angle(quat), self.data.qpos[self._finger_qpos]]
+        ).astype(np.float32)
+
+    def render(self, camera: str) -> np.ndarray:
+        """uint8 [3, H, W] image from a named camera."""
+        if self._renderer is None:
+            raise RuntimeError("this simulation was built without cameras (SimConfig.cameras is empty)")
+        self._renderer.update_scene(self.data, camera=camera)
+        return np.ascontiguousarray(self._renderer.render().transpose(2, 0, 1))
+
+    def images(self) -> dict[str, np.ndarray]:
+        return {camera: self.render(camera) for camera in self.config.cameras}
+
+    def success(self) -> bool:
+        """The target bowl is on the plate (LIBERO's On): in contact, above it, close to its centre in xy."""
+        data = self.data
+        bowl_pos = data.xpos[self._target_body]
+        plate_pos = data.xpos[self._plate_body]
+        if bowl_pos[2] < plate_pos[2] + PLATE_HEIGHT - 0.01:
+            return False
+        if np.linalg.norm(bowl_pos[:2] - plate_pos[:2]) > ON_PLATE_XY_TOLERANCE:
+            return False
+        bodies = self.model.geom_bodyid[data.contact.geom[: data.ncon]]
+        touching = ((bodies[:, 0] == self._target_body) & (bodies[:, 1] == self._plate_body)) | (
+            (bodies[:, 1] == self._target_body) & (bodies[:, 0] == self._plate_body)
+        )
+        return bool(touching.any())
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

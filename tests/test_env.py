@@ -1,0 +1,343 @@
+"""The degraded arm: kinematics, health semantics, TorchRL interface, success predicate, bad input."""
+
+import warnings
+from functools import partial
+
+import gymnasium
+import mujoco
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data.vla import validate_vla_tensordict
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from hvla.envs import GYM_ID, DegradedArmEnv, FailureOnset, FixedHealth, RandomHealth
+from hvla.envs.scene import (
+    PANDA_DH,
+    PANDA_FLANGE_D,
+    PANDA_HAND_YAW,
+    PANDA_HOME_QPOS,
+    PANDA_JOINT_LIMITS,
+    PANDA_TCP_D,
+    PLATE_HEIGHT,
+    ROBOT_BASE_HEIGHT,
+)
+from hvla.envs.sim import ArmSim, SimConfig
+from hvla.envs.tasks import INIT_STATES_PATH, generate_init_states, load_init_states
+from hvla.health import health_from_weakness
+
+
+def _rot_x(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]])
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+
+
+def _trans(x: float = 0.0, z: float = 0.0) -> np.ndarray:
+    out = np.eye(4)
+    out[0, 3], out[2, 3] = x, z
+    return out
+
+
+def panda_forward_kinematics(qpos: np.ndarray) -> np.ndarray:
+    """Craig's modified DH chain of the Panda, base on its pedestal, to the tool centre point."""
+    pose = _trans(z=ROBOT_BASE_HEIGHT)
+    for (a, d, alpha), q in zip(PANDA_DH, qpos, strict=True):
+        pose = pose @ _rot_x(alpha) @ _trans(x=a) @ _rot_z(q) @ _trans(z=d)
+    return pose @ _trans(z=PANDA_FLANGE_D) @ _rot_z(PANDA_HAND_YAW) @ _trans(z=PANDA_TCP_D)
+
+
+@pytest.fixture
+def sim():
+    arm = ArmSim(SimConfig(cameras=()))
+    yield arm
+    arm.close()
+
+
+def test_home_pose_matches_panda_forward_kinematics(sim):
+    sim.reset(0, 0, np.ones(7))
+    expected = panda_forward_kinematics(np.asarray(PANDA_HOME_QPOS))
+    np.testing.assert_allclose(sim.data.site_xpos[sim._tcp], expected[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(sim.data.site_xmat[sim._tcp].reshape(3, 3), expected[:3, :3], atol=1e-9)
+    # And at a random configuration: the MJCF chain is the DH chain everywhere.
+    qpos = np.random.default_rng(0).uniform(*np.asarray(PANDA_JOINT_LIMITS).T)
+    sim.data.qpos[:7] = qpos
+    mujoco.mj_kinematics(sim.model, sim.data)
+    np.testing.assert_allclose(sim.data.site_xpos[sim._tcp], panda_forward_kinematics(qpos)[:3, 3], atol=1e-9)
+
+
+def test_osc_moves_the_end_effector_along_the_commanded_axis(sim):
+    sim.reset(2, 0, np.ones(7))
+    start = sim.state()
+    for _ in range(10):
+        assert sim.step(np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0]))
+    moved = sim.state()[:3] - start[:3]
+    assert moved[1] > 0.08  # ~0.015 m per step at full command, like robosuite's OSC_POSE
+    assert abs(moved[0]) < 0.02 and abs(moved[2]) < 0.02
+
+
+def test_range_shrinks_towards_home(sim):
+    health = np.array([1.0, 0.5, 0.25, 0.8, 1.0, 0.0, 0.6])
+    sim.reset(0, 0, health)
+    home = np.asarray(PANDA_HOME_QPOS)
+    limits = np.asarray(PANDA_JOINT_LIMITS)
+    expected = home[:, None] + health[:, None] * (limits - home[:, None])
+    np.testing.assert_allclose(sim.model.jnt_range[:7], expected)
+    np.testing.assert_allclose(sim.model.jnt_range[1], [home[1] + 0.5 * (limits[1, 0] - home[1]), home[1] + 0.5 * (limits[1, 1] - home[1])])
+
+
+def _drive(sim: ArmSim, steps: int, seed: int = 0) -> np.ndarray:
+    """Push the arm around with saturated random commands; return the joint trajectory."""
+    rng = np.random.default_rng(seed)
+    trajectory = []
+    for _ in range(steps):
+        sim.step(np.sign(rng.uniform(-1, 1, 7)))
+        trajectory.append(sim.data.qpos[:7].copy())
+    return np.array(trajectory)
+
+
+@pytest.mark.parametrize("joint", [1, 3, 5])
+def test_locked_joint_does_not_move(sim, joint):
+    sim.reset(2, 0, health_from_weakness(joint, 1.0))
+    trajectory = _drive(sim, 40)
+    assert np.abs(trajectory[:, joint] - PANDA_HOME_QPOS[joint]).max() < 1e-3
+    other = 0 if joint != 0 else 2
+    assert np.ptp(trajectory[:, other]) > 0.05  # the other joints still move
+
+
+def test_degraded_joint_stays_in_its_shrunk_range(sim):
+    sim.reset(2, 0, health_from_weakness(3, 0.9))  # elbow at h = 0.1
+    trajectory = _drive(sim, 40, seed=1)
+    low, high = sim.model.jnt_range[3]
+    assert trajectory[:, 3].min() > low - 5e-3 and trajectory[:, 3].max() < high + 5e-3
+
+
+def test_motor_torque_scales_with_health(sim):
+    health = np.array([1.0, 0.5, 1.0, 0.3, 1.0, 1.0, 0.0])
+    sim.reset(2, 0, health)
+    sim.step(np.array([0.5, -0.5, 0.5, 0.2, 0.2, 0.2, 0.0]))
+    np.testing.assert_allclose(sim.data.actuator_force[:7], health * sim.data.ctrl[:7], atol=1e-9)
+    assert np.abs(sim.data.ctrl[:7]).min() > 0  # the controller asked every joint for torque
+
+
+def test_weak_shoulder_sags_under_gravity(sim):
+    def drop(health: np.ndarray) -> float:
+        sim.reset(2, 0, health)
+        z0 = sim.state()[2]
+        for _ in range(20):
+            sim.step(np.zeros(7))  # "hold still"
+        return z0 - sim.state()[2]
+
+    assert drop(np.ones(7)) < 0.01
+    assert drop(health_from_weakness(1, 0.9)) > 0.03  # gravity compensation is scaled too
+
+
+def _place_target_bowl(sim: ArmSim, offset: np.ndarray) -> None:
+    plate = sim.data.xpos[sim._plate_body].copy()
+    address = sim.model.joint("bowl_a").qposadr[0]
+    sim.data.qpos[address : address + 3] = plate + offset
+    sim.data.qvel[:] = 0
+    mujoco.mj_forward(sim.model, sim.data)
+    for _ in range(10):
+        sim.step(np.zeros(7))
+
+
+def test_bowl_on_the_plate_is_success_and_beside_it_is_not(sim):
+    sim.reset(2, 0, np.ones(7))
+    assert not sim.success()
+    _place_target_bowl(sim, np.array([0.0, 0.0, PLATE_HEIGHT + 0.002]))
+    assert sim.success()
+    sim.reset(2, 0, np.ones(7))
+    _place_target_bowl(sim, np.array([0.0, 0.17, 0.002]))  # on the table, right beside the plate
+    assert not sim.success()
+    sim.reset(2, 0, np.ones(7))
+    _place_target_bowl(sim, np.array([0.07, 0.0, PLATE_HEIGHT + 0.002]))  # on the plate's rim, off centre
+    assert not sim.success()
+
+
+def test_distractor_on_the_plate_is_not_success(sim):
+    sim.reset(2, 0, np.ones(7))
+    plate = sim.data.xpos[sim._plate_body].copy()
+    address = sim.model.joint("bowl_b").qposadr[0]
+    sim.data.qpos[address : address + 3] = plate + [0, 0, PLATE_HEIGHT + 0.002]
+    mujoco.mj_forward(sim.model, sim.data)
+    for _ in range(10):
+        sim.step(np.zeros(7))
+    assert not sim.success()
+
+
+def test_torchrl_specs_and_vla_schema():
+    env = DegradedArmEnv(task_id=3, image_size=64, seed=0, max_episode_steps=5)
+    try:
+        check_env_specs(env)
+        rollout = env.rollout(3)
+        validate_vla_tensordict(rollout)
+        assert rollout["observation", "image", "agentview"].shape == (3, 3, 64, 64)
+        assert rollout["observation", "image", "wrist"].dtype == torch.uint8
+        assert rollout["observation", "state"].shape == (3, 8)
+        assert rollout["observation", "health"].shape == (3, 7)
+        assert rollout[0]["language_instruction"] == "pick up the black bowl on the cookie box and place it on the plate"
+    finally:
+        env.close()
+
+
+def test_image_size_256():
+    env = DegradedArmEnv(task_id=0, image_size=256, cameras=("wrist",), seed=0)
+    try:
+        assert env.reset()["observation", "image", "wrist"].shape == (3, 256, 256)
+    finally:
+        env.close()
+
+
+def test_reset_tensordict_picks_episode_and_health():
+    env = DegradedArmEnv(cameras=(), seed=0)
+    health = torch.tensor([1.0, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0])
+    td = env.reset(TensorDict(task_id=7, init_state_id=11, health=health))
+    assert int(td["task_id"]) == 7 and int(td["init_state_id"]) == 11
+    torch.testing.assert_close(td["observation", "health"], health)
+    assert "stove" in td["language_instruction"]
+    np.testing.assert_allclose(env.sim.model.actuator_gainprm[1, 0], 0.3)
+    env.close()
+
+
+def test_same_seed_same_trajectory():
+    def run(seed: int) -> torch.Tensor:
+        env = DegradedArmEnv(cameras=(), seed=seed)
+        env.set_seed(seed)
+        torch.manual_seed(seed)
+        rollout = env.rollout(15)
+        env.close()
+        return rollout["next", "observation", "state"], rollout["task_id"]
+
+    (states_a, task_a), (states_b, task_b) = run(3), run(3)
+    torch.testing.assert_close(states_a, states_b, rtol=0, atol=0)
+    assert torch.equal(task_a, task_b)
+
+
+def _make_sampled_env(seed: int) -> TransformedEnv:
+    return TransformedEnv(DegradedArmEnv(cameras=(), seed=seed, max_episode_steps=3), RandomHealth(seed=seed))
+
+
+@pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
+def test_batched_envs(batched):
+    env = batched(2, [partial(_make_sampled_env, 0), partial(_make_sampled_env, 1)])
+    try:
+        check_env_specs(env)
+        rollout = env.rollout(4, break_when_any_done=False)
+        assert rollout.shape == (2, 4)
+        health = rollout["observation", "health"]
+        assert (health < 1).sum(-1).eq(1).all()  # one degraded joint per episode
+        assert not torch.equal(health[0, 0], health[1, 0])  # each worker draws its own
+    finally:
+        env.close()
+
+
+def test_random_health_sampler_distribution():
+    sampler = RandomHealth(num_degraded=(1, 2), weakness=(0.3, 0.9), seed=0)
+    samples = np.array([sampler.sample() for _ in range(400)])
+    degraded = (samples < 1).sum(1)
+    assert set(degraded) == {1, 2}
+    assert set(np.round(1 - samples[samples < 1], 6)) == {0.3, 0.9}
+    continuous = RandomHealth(weakness=(0.2, 0.4), continuous=True, healthy_probability=0.5, seed=0)
+    samples = np.array([continuous.sample() for _ in range(400)])
+    healthy = (samples == 1).all(1)
+    assert 0.4 < healthy.mean() < 0.6
+    levels = 1 - samples[~healthy].min(1)
+    assert levels.min() >= 0.2 and levels.max() <= 0.4
+
+
+def test_failure_onset_changes_health_mid_episode():
+    after = health_from_weakness(3, 0.5)
+    env = TransformedEnv(DegradedArmEnv(cameras=(), seed=0, max_episode_steps=5), FailureOnset(after, onset_step=2))
+    rollout = env.rollout(10, break_when_any_done=False)
+    elbow = rollout["next", "observation", "health"][:, 3].tolist()
+    assert elbow == [1.0, 1.0, 0.5, 0.5, 0.5, 1.0, 1.0, 0.5, 0.5, 0.5]
+    env.close()
+
+
+def test_fixed_health_transform_sets_every_episode():
+    env = TransformedEnv(DegradedArmEnv(cameras=(), seed=0, max_episode_steps=2), FixedHealth.single_joint(5, 0.7))
+    rollout = env.rollout(6, break_when_any_done=False)
+    assert torch.allclose(rollout["observation", "health"][:, 5], torch.tensor(0.3))
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "health, message",
+    [
+        (np.ones(6), "shape"),
+        (np.r_[np.ones(6), np.nan], "finite"),
+        (np.r_[np.ones(6), 1.5], "J6"),
+        (np.r_[-0.1, np.ones(6)], "J0"),
+    ],
+)
+def test_bad_health_raises(health, message):
+    env = DegradedArmEnv(cameras=())
+    with pytest.raises(ValueError, match=message):
+        env.reset(TensorDict(health=torch.as_tensor(health, dtype=torch.float32)))
+    with pytest.raises(ValueError, match=message):
+        DegradedArmEnv(cameras=(), health=health)
+    env.close()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_action_raises(bad):
+    env = DegradedArmEnv(cameras=())
+    td = env.reset()
+    td["action"] = torch.tensor([0.0, bad, 0, 0, 0, 0, 0])
+    with pytest.raises(ValueError, match="finite"):
+        env.step(td)
+    env.close()
+
+
+def test_physics_blow_up_truncates_with_a_warning():
+    env = DegradedArmEnv(cameras=())
+    td = env.reset()
+    env.sim.data.qvel[:7] = 1e12
+    td["action"] = torch.zeros(7)
+    with pytest.warns(RuntimeWarning, match="blew up"):
+        out = env.step(td)
+    assert bool(out["next", "truncated"]) and bool(out["next", "done"]) and not bool(out["next", "success"])
+    env.close()
+
+
+def test_episode_limit_truncates():
+    env = DegradedArmEnv(cameras=(), max_episode_steps=4)
+    rollout = env.rollout(10)
+    assert rollout.shape[0] == 4 and bool(rollout[-1]["next", "truncated"])
+    env.close()
+
+
+def test_shipped_init_states_are_the_versioned_ones():
+    shipped = load_init_states()
+    regenerated = generate_init_states(int(shipped["seed"]))
+    assert INIT_STATES_PATH.name == "init_states_v1.npz"
+    for key in ("fixtures", "bowls"):
+        np.testing.assert_allclose(shipped[key], regenerated[key])
+    assert shipped["fixtures"].shape[:2] == (10, 50)
+
+
+def test_gymnasium_registration():
+    env = gymnasium.make(GYM_ID, task_id=1, image_size=32)
+    try:
+        obs, info = env.reset(seed=0, options={"health": health_from_weakness(2, 0.5)})
+        assert obs["agentview"].shape == (32, 32, 3) and obs["health"][2] == pytest.approx(0.5)
+        assert "ramekin" in info["instruction"]
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert reward == 0.0 and not terminated and "is_success" in info
+    finally:
+        env.close()
+
+
+def test_no_warnings_in_a_normal_episode():
+    env = DegradedArmEnv(cameras=(), seed=0, max_episode_steps=30)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        env.rollout(30)
+    env.close()
