@@ -296,7 +296,8 @@ def test_non_finite_action_raises(bad):
     env.close()
 
 
-def test_physics_blow_up_truncates_with_a_warning():
+def test_physics_blow_up_truncates_with_a_warning(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT to the working directory
     env = DegradedArmEnv(cameras=())
     td = env.reset()
     env.sim.data.qvel[:7] = 1e12
