@@ -1,0 +1,50 @@
+"""Policy modules: backbones, the bridge-attention action head, the Health Projector and the
+``HealthConditionedVLA`` policy that composes them as TensorDictModules."""
+
+from hvla.modules.action_head import BridgeAttentionActionHead, BridgeAttentionBlock, RotaryEmbedding
+from hvla.modules.backbones import CompactVLBackbone, HashingTokenizer, PatchEncoder, Qwen2VLABackbone
+from hvla.modules.configs import (
+    ActionHeadConfig,
+    CompactBackboneConfig,
+    HealthVLAConfig,
+    Qwen2BackboneConfig,
+)
+from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer
+from hvla.modules.policy import (
+    ACTION_QUERY_FEATURES_KEY,
+    NORMALIZED_CHUNK_KEY,
+    NORMALIZED_STATE_KEY,
+    PAPER_TRAINABLE_GROUPS,
+    PROPRIO_TOKEN_KEY,
+    TASK_FEATURES_KEY,
+    HealthConditionedVLA,
+)
+from hvla.modules.projectors import HealthProjector, ProprioProjector, VisionProjector, validate_health_batch
+
+__all__ = [
+    "ACTION_QUERY_FEATURES_KEY",
+    "ACTION_STATS_KEY",
+    "ActionHeadConfig",
+    "BoundsQ99Normalizer",
+    "BridgeAttentionActionHead",
+    "BridgeAttentionBlock",
+    "CompactBackboneConfig",
+    "CompactVLBackbone",
+    "HashingTokenizer",
+    "HealthConditionedVLA",
+    "HealthProjector",
+    "HealthVLAConfig",
+    "NORMALIZED_CHUNK_KEY",
+    "NORMALIZED_STATE_KEY",
+    "PAPER_TRAINABLE_GROUPS",
+    "PROPRIO_TOKEN_KEY",
+    "PatchEncoder",
+    "ProprioProjector",
+    "Qwen2BackboneConfig",
+    "Qwen2VLABackbone",
+    "RotaryEmbedding",
+    "STATE_STATS_KEY",
+    "TASK_FEATURES_KEY",
+    "VisionProjector",
+    "validate_health_batch",
+]

@@ -1,0 +1,254 @@
+"""Vision-language backbones: two camera images + instruction -> per-layer head features.
+
+Both backbones share one interface, which is all the action head and the policy rely on:
+
+- ``forward(agentview, wrist, instruction) -> (task_features, action_query_features)``, with
+  images uint8 [..., 3, H, W] (float in [0, 1] also accepted) and the instruction a ``str``
+  or a (nested) list of ``str`` matching the batch; outputs [..., L, Kt, d] (vision positions)
+  and [..., L, Q, d] (the Q = 64 action-query positions), index i = output of layer i+1;
+- attributes ``width`` (d) and ``num_layers`` (L);
+- ``parameter_groups()``: ``{"vision", "language_model", "action_queries"}`` -> parameters.
+
+The sequence is [vision tokens of both cameras ; instruction tokens ; action queries]: the
+queries take the place of VLA-Adapter's 64 placeholder tokens at the end of the LLM input.
+"""
+
+import re
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from hvla.keys import CAMERAS
+from hvla.modules.configs import BackboneConfig, CompactBackboneConfig, Qwen2BackboneConfig
+from hvla.modules.projectors import VisionProjector
+
+
+def instruction_strings(instruction: Any, count: int) -> list[str]:
+    """``count`` instruction strings from a str (shared by the batch) or a nested list of str."""
+    if isinstance(instruction, str):
+        return [instruction] * count
+    flat: list[Any] = []
+    pending = [instruction]
+    while pending:
+        item = pending.pop()
+        if isinstance(item, (list, tuple)):
+            pending.extend(reversed(item))
+        else:
+            flat.append(item)
+    if len(flat) != count or not all(isinstance(s, str) for s in flat):
+        raise ValueError(f"instruction must be a str or {count} str (one per batch element), got {instruction!r}")
+    return flat
+
+
+def _flatten_batch(images: torch.Tensor) -> torch.Tensor:
+    return images.reshape(-1, *images.shape[-3:])
+
+
+class PatchEncoder(nn.Module):
+    """ViT-style patch embedding shared by the cameras, with per-camera and per-patch embeddings.
+
+    Images are scaled to [-1, 1] (uint8 / 255, or float assumed in [0, 1]); output
+    [N, cameras * patches, width] in ``CAMERAS`` order.
+    """
+
+    def __init__(self, image_size: int, patch_size: int, width: int) -> None:
+        super().__init__()
+        self.image_size = image_size
+        self.proj = nn.Conv2d(3, width, kernel_size=patch_size, stride=patch_size)
+        self.patch_position = nn.Parameter(0.02 * torch.randn((image_size // patch_size) ** 2, width))
+        self.camera_embedding = nn.Parameter(0.02 * torch.randn(len(CAMERAS), 1, width))
+
+    def forward(self, images: Sequence[torch.Tensor]) -> torch.Tensor:
+        tokens = []
+        for camera, (name, image) in enumerate(zip(CAMERAS, images, strict=True)):
+            if image.shape[-3:] != (3, self.image_size, self.image_size):
+                raise ValueError(
+                    f"{name} image must be [..., 3, {self.image_size}, {self.image_size}], got {tuple(image.shape)}"
+                )
+            pixels = image.to(self.proj.weight.device)
+            pixels = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.to(self.proj.weight.dtype)
+            patches = self.proj(2 * pixels - 1).flatten(2).transpose(1, 2)
+            tokens.append(patches + self.patch_position + self.camera_embedding[camera])
+        return torch.cat(tokens, dim=1)
+
+
+class HashingTokenizer:
+    """Lower-cased words -> ids 1..vocab_size-1 by CRC32, padded with 0 to exactly ``max_tokens``.
+
+    Needs no vocabulary or download, is deterministic across processes (unlike ``hash``) and
+    defined for unseen words; distinct words may collide, rarely at 4096 buckets. The fixed
+    length makes every element's sequence independent of its batch, with no attention mask.
+    """
+
+    def __init__(self, vocab_size: int, max_tokens: int) -> None:
+        self.vocab_size = vocab_size
+        self.max_tokens = max_tokens
+
+    def __call__(self, texts: Sequence[str], device: torch.device) -> torch.Tensor:
+        """Token ids [len(texts), max_tokens]; longer texts are truncated."""
+        ids = torch.zeros(len(texts), self.max_tokens, dtype=torch.long)
+        for index, text in enumerate(texts):
+            words = re.findall(r"[a-z0-9]+", text.lower())[: self.max_tokens]
+            ids[index, : len(words)] = torch.tensor(
+                [1 + zlib.crc32(word.encode()) % (self.vocab_size - 1) for word in words], dtype=torch.long
+            )
+        return ids.to(device)
+
+
+def _split_layers(
+    layer_states: Sequence[torch.Tensor], num_task_tokens: int, num_queries: int, batch_shape: torch.Size
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-layer [N, S, d] states -> task / action-query features [*batch, L, K, d]."""
+    states = torch.stack(tuple(layer_states), dim=1)
+    task = states[:, :, :num_task_tokens]
+    queries = states[:, :, -num_queries:]
+    return task.reshape(*batch_shape, *task.shape[1:]), queries.reshape(*batch_shape, *queries.shape[1:])
+
+
+class CompactVLBackbone(nn.Module):
+    """Default backbone: patch encoder + hashed instruction words + 64 action queries + L pre-norm
+    bidirectional transformer layers. Small enough to train from scratch on CPU.
+    """
+
+    def __init__(self, config: CompactBackboneConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.width = config.width
+        self.num_layers = config.num_layers
+        self.vision = PatchEncoder(config.image_size, config.patch_size, config.width)
+        self.tokenizer = HashingTokenizer(config.vocab_size, config.max_instruction_tokens)
+        self.word_embedding = nn.Embedding(config.vocab_size, config.width, padding_idx=0)
+        self.word_position = nn.Parameter(0.02 * torch.randn(config.max_instruction_tokens, config.width))
+        self.action_queries = nn.Embedding(config.num_action_queries, config.width)
+        nn.init.normal_(self.action_queries.weight, std=0.02)
+        self.layers = nn.ModuleList(
+            nn.TransformerEncoderLayer(
+                config.width,
+                config.num_heads,
+                config.mlp_ratio * config.width,
+                dropout=0.0,
+                activation="gelu",
+                batch_first=True,
+                norm_first=True,
+            )
+            for _ in range(config.num_layers)
+        )
+
+    def forward(
+        self, agentview: torch.Tensor, wrist: torch.Tensor, instruction: Any
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        batch_shape = agentview.shape[:-3]
+        vision = self.vision([_flatten_batch(agentview), _flatten_batch(wrist)])
+        count = vision.shape[0]
+        ids = self.tokenizer(instruction_strings(instruction, count), vision.device)
+        words = self.word_embedding(ids) + self.word_position
+        queries = self.action_queries.weight.expand(count, -1, -1)
+        x = torch.cat([vision, words, queries], dim=1)
+        layer_states = []
+        for layer in self.layers:
+            x = layer(x)
+            layer_states.append(x)
+        return _split_layers(layer_states, vision.shape[1], queries.shape[1], batch_shape)
+
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        return {
+            "vision": list(self.vision.parameters()),
+            "language_model": [self.word_embedding.weight, self.word_position, *self.layers.parameters()],
+            "action_queries": [self.action_queries.weight],
+        }
+
+
+class Qwen2VLABackbone(nn.Module):
+    """VLA-Adapter-style backbone around a Qwen2 LLM loaded from ``config.llm_path`` (local only).
+
+    LLM input: [projected vision patches ; prompt tokens (left-padded, masked) ; 64 action
+    queries]; position ids skip padding, so an element's features do not depend on what it is
+    batched with. Causal attention (the LLM's own). The per-layer features are the LLM's hidden
+    states 1..L (the last one after the final norm, as ``transformers`` returns them).
+
+    Vision: ``self.vision`` is a from-scratch ``PatchEncoder`` stand-in. With real DINOv2 +
+    SigLIP weights, replace it by a module mapping the camera list [N, 3, H, W] to patch
+    features [N, P, vision_width] (fused DINOv2-L + SigLIP-So400m: vision_width 1024 + 1152 =
+    2176, 256 patches per 224 px camera) and set ``vision_width`` so ``vision_projector``
+    (upstream's fused-projector shape) matches.
+
+    What loading a real VLA-Adapter checkpoint does and does not get from this class: the Qwen2
+    LLM weights and tokenizer load from a local ``transformers`` directory; the action-query,
+    projector and head shapes match upstream. Not provided: a key converter for upstream's files
+    (prismatic ``vision_backbone.*`` / ``projector.*`` / ``action_queries`` and the separate
+    action-head and proprio-projector state dicts), the timm DINOv2/SigLIP featurizers and their
+    preprocessing, upstream's exact prompt (BOS and trailing stop token) and its gripper
+    convention (1 open / 0 close, here -1 open / +1 close). Nothing here was compared
+    numerically against upstream outputs.
+    """
+
+    def __init__(self, config: Qwen2BackboneConfig) -> None:
+        super().__init__()
+        from transformers import AutoModel, AutoTokenizer
+
+        path = Path(config.llm_path)
+        if not path.is_dir():
+            raise FileNotFoundError(f"Qwen2 checkpoint directory {path} does not exist (nothing is downloaded)")
+        self.config = config
+        self.language_model = AutoModel.from_pretrained(path, local_files_only=True, dtype=torch.float32)
+        model_type = self.language_model.config.model_type
+        if model_type != "qwen2":
+            raise ValueError(f"{path} holds a {model_type!r} model, expected 'qwen2'")
+        self.tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
+        if self.tokenizer.pad_token_id is None:
+            raise ValueError(f"the tokenizer in {path} has no pad token")
+        self.width = self.language_model.config.hidden_size
+        self.num_layers = self.language_model.config.num_hidden_layers
+        self.vision = PatchEncoder(config.image_size, config.patch_size, config.vision_width)
+        self.vision_projector = VisionProjector(config.vision_width, self.width)
+        self.action_queries = nn.Embedding(config.num_action_queries, self.width)
+        nn.init.normal_(self.action_queries.weight, std=0.02)
+
+    def forward(
+        self, agentview: torch.Tensor, wrist: torch.Tensor, instruction: Any
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        batch_shape = agentview.shape[:-3]
+        vision = self.vision_projector(self.vision([_flatten_batch(agentview), _flatten_batch(wrist)]))
+        count, device = vision.shape[0], vision.device
+        prompts = [self.config.prompt_template.format(instruction=s) for s in instruction_strings(instruction, count)]
+        tokens = self.tokenizer(
+            prompts,
+            add_special_tokens=False,
+            padding=True,
+            padding_side="left",
+            truncation=True,
+            max_length=self.config.max_instruction_tokens,
+            return_tensors="pt",
+        )
+        words = self.language_model.get_input_embeddings()(tokens.input_ids.to(device))
+        queries = self.action_queries.weight.expand(count, -1, -1)
+        ones = tokens.attention_mask.new_ones
+        mask = torch.cat(
+            [ones(count, vision.shape[1]), tokens.attention_mask, ones(count, queries.shape[1])], dim=1
+        ).to(device)
+        output = self.language_model(
+            inputs_embeds=torch.cat([vision, words, queries], dim=1),
+            attention_mask=mask,
+            position_ids=(mask.cumsum(-1) - 1).clamp(min=0),
+            output_hidden_states=True,
+            use_cache=False,
+        )
+        return _split_layers(output.hidden_states[1:], vision.shape[1], queries.shape[1], batch_shape)
+
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        return {
+            "vision": [*self.vision.parameters(), *self.vision_projector.parameters()],
+            "language_model": list(self.language_model.parameters()),
+            "action_queries": [self.action_queries.weight],
+        }
+
+
+def build_backbone(config: BackboneConfig) -> CompactVLBackbone | Qwen2VLABackbone:
+    """The backbone module a backbone config describes."""
+    if isinstance(config, Qwen2BackboneConfig):
+        return Qwen2VLABackbone(config)
+    return CompactVLBackbone(config)

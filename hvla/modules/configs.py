@@ -1,0 +1,199 @@
+"""Dataclass configurations of the policy modules (LeRobot-style: configuration apart from modeling).
+
+Every config round-trips through plain JSON (``to_dict`` / ``from_dict``) so that a checkpoint's
+``config.json`` fully describes the architecture; ``from_dict`` rejects unknown and missing
+fields by name instead of silently ignoring them.
+"""
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from hvla.keys import ACTION_DIM, CHUNK_SIZE, STATE_DIM
+
+#: Width of Qwen2.5-0.5B, the paper's backbone LLM (and hence of its action head).
+PAPER_WIDTH = 896
+#: Qwen2.5-0.5B has 24 layers; head block i reads layer i + 1.
+PAPER_NUM_BLOCKS = 24
+#: Learnable action queries appended to the backbone input (VLA-Adapter's NUM_TOKENS).
+NUM_ACTION_QUERIES = 64
+
+
+def _check_type(value: Any, expected: Any, where: str) -> None:
+    """Reject JSON values of the wrong scalar type (``bool`` is not an ``int`` here)."""
+    if expected not in (int, float, bool, str):
+        return
+    allowed = (int, float) if expected is float else (expected,)
+    if (isinstance(value, bool) and expected is not bool) or not isinstance(value, allowed):
+        raise ValueError(f"{where}: expected {expected.__name__}, got {value!r}")
+
+
+def _from_dict(cls: type, data: dict[str, Any], where: str, **built: Any) -> Any:
+    """Build dataclass ``cls`` from JSON ``data`` plus already-built nested ``built`` values.
+
+    Unknown, missing and wrongly typed fields raise ValueError naming them.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}; {cls.__name__} has {sorted(fields)}")
+    given = set(data) | set(built)
+    missing = [
+        name
+        for name, f in fields.items()
+        if name not in given and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        raise ValueError(f"{where}: missing required field(s) {missing}")
+    for name, value in data.items():
+        _check_type(value, fields[name].type, f"{where}.{name}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    try:
+        return cls(**values, **built)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{where}: {err}") from err
+
+
+def _check_divisible(width: int, num_heads: int, owner: str) -> None:
+    if width % num_heads:
+        raise ValueError(f"{owner}: width {width} is not divisible by num_heads {num_heads}")
+
+
+@dataclass
+class ActionHeadConfig:
+    """The bridge-attention ("Pro") action head. Defaults are a small CPU model; see ``paper()``."""
+
+    width: int = 128
+    num_blocks: int = 4
+    num_heads: int = 8
+    chunk_size: int = CHUNK_SIZE
+    action_dim: int = ACTION_DIM
+    rope_base: float = 10000.0
+    #: Std of the Gaussian noise added to the (otherwise zero) stem input in training mode.
+    stem_noise_std: float = 0.02
+
+    def __post_init__(self) -> None:
+        _check_divisible(self.width, self.num_heads, "ActionHeadConfig")
+        if (self.width // self.num_heads) % 2:
+            raise ValueError(f"ActionHeadConfig: head dim {self.width // self.num_heads} must be even for RoPE")
+        if min(self.num_blocks, self.chunk_size, self.action_dim) < 1:
+            raise ValueError("ActionHeadConfig: num_blocks, chunk_size and action_dim must be >= 1")
+
+    @classmethod
+    def paper(cls) -> "ActionHeadConfig":
+        """VLA-Adapter Pro's head: width 896, 24 blocks, 8 heads (179,286,047 parameters)."""
+        return cls(width=PAPER_WIDTH, num_blocks=PAPER_NUM_BLOCKS)
+
+
+@dataclass
+class CompactBackboneConfig:
+    """Small vision-language transformer trainable from scratch on CPU (no downloads)."""
+
+    type: ClassVar[str] = "compact"
+    width: int = 128
+    num_layers: int = 4
+    num_heads: int = 4
+    mlp_ratio: int = 2
+    image_size: int = 128
+    patch_size: int = 16
+    #: Hash buckets of the word-hashing instruction tokenizer (id 0 is padding).
+    vocab_size: int = 4096
+    max_instruction_tokens: int = 16
+    num_action_queries: int = NUM_ACTION_QUERIES
+
+    def __post_init__(self) -> None:
+        _check_divisible(self.width, self.num_heads, "CompactBackboneConfig")
+        if self.image_size % self.patch_size:
+            raise ValueError(
+                f"CompactBackboneConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}"
+            )
+
+
+@dataclass
+class Qwen2BackboneConfig:
+    """VLA-Adapter-style backbone: a Qwen2 LLM loaded from a local directory (never downloaded).
+
+    ``llm_path`` must hold a ``transformers`` Qwen2 checkpoint and its tokenizer. The vision side
+    is a patch encoder of width ``vision_width`` followed by VLA-Adapter's fused-projector MLP
+    to the LLM width; 224 / 14 gives 256 patches per camera, 512 task tokens, as upstream.
+    """
+
+    type: ClassVar[str] = "qwen2"
+    llm_path: str
+    image_size: int = 224
+    patch_size: int = 14
+    vision_width: int = 256
+    max_instruction_tokens: int = 64
+    num_action_queries: int = NUM_ACTION_QUERIES
+    prompt_template: str = "In: What action should the robot take to {instruction}?\nOut:"
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.patch_size:
+            raise ValueError(
+                f"Qwen2BackboneConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}"
+            )
+        if "{instruction}" not in self.prompt_template:
+            raise ValueError("Qwen2BackboneConfig: prompt_template must contain '{instruction}'")
+
+
+BackboneConfig = CompactBackboneConfig | Qwen2BackboneConfig
+BACKBONE_CONFIGS: dict[str, type] = {c.type: c for c in (CompactBackboneConfig, Qwen2BackboneConfig)}
+
+
+@dataclass
+class HealthVLAConfig:
+    """Full policy: backbone + proprio/health projectors + action head + normalisation.
+
+    ``use_health=False`` gives the health-blind baseline: the same model without the Health
+    Projector (its state dict is the conditioned one's minus ``health_projector`` entries).
+    """
+
+    backbone: BackboneConfig = field(default_factory=CompactBackboneConfig)
+    head: ActionHeadConfig = field(default_factory=ActionHeadConfig)
+    use_health: bool = True
+    #: Hidden width of the Health Projector MLP (896 in the paper).
+    health_hidden_dim: int = 128
+    state_dim: int = STATE_DIM
+    #: Action dims passed through normalisation unchanged: the gripper (-1 open, +1 close).
+    unnormalized_action_dims: tuple[int, ...] = (ACTION_DIM - 1,)
+
+    def __post_init__(self) -> None:
+        bad = [d for d in self.unnormalized_action_dims if not 0 <= d < self.head.action_dim]
+        if bad:
+            raise ValueError(f"HealthVLAConfig: unnormalized_action_dims {bad} outside 0..{self.head.action_dim - 1}")
+
+    @classmethod
+    def paper(cls, llm_path: str) -> "HealthVLAConfig":
+        """The paper's model: Qwen2.5-0.5B backbone at ``llm_path``, Pro head, 810,880-parameter projector."""
+        return cls(
+            backbone=Qwen2BackboneConfig(llm_path=llm_path),
+            head=ActionHeadConfig.paper(),
+            health_hidden_dim=PAPER_WIDTH,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["backbone"] = {"type": self.backbone.type, **data["backbone"]}
+        data["unnormalized_action_dims"] = list(self.unnormalized_action_dims)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "HealthVLAConfig":
+        if not isinstance(data, dict):
+            raise ValueError(f"config: expected a JSON object, got {type(data).__name__}")
+        data = dict(data)
+        built = {}
+        if "backbone" in data:
+            backbone = data.pop("backbone")
+            kind = backbone.get("type") if isinstance(backbone, dict) else None
+            if kind not in BACKBONE_CONFIGS:
+                raise ValueError(
+                    f"config.backbone: 'type' must be one of {sorted(BACKBONE_CONFIGS)}, got {kind!r}"
+                )
+            fields = {k: v for k, v in backbone.items() if k != "type"}
+            built["backbone"] = _from_dict(BACKBONE_CONFIGS[kind], fields, "config.backbone")
+        if "head" in data:
+            built["head"] = _from_dict(ActionHeadConfig, data.pop("head"), "config.head")
+        return _from_dict(cls, data, "config", **built)

@@ -1,0 +1,236 @@
+"""``HealthConditionedVLA``: the policy as a ``TensorDictSequential`` of named TensorDictModules.
+
+Stages and keys (each stage is a TensorDictModule; take any of them into your own pipeline):
+
+    normalize_state    ("observation", "state") [.., 8]      -> NORMALIZED_STATE_KEY
+    backbone           ("observation", "image", cam) uint8 [.., 3, H, W] for cam in CAMERAS,
+                       "language_instruction"                 -> TASK_FEATURES_KEY,
+                                                                 ACTION_QUERY_FEATURES_KEY
+    proprio_projector  NORMALIZED_STATE_KEY                   -> PROPRIO_TOKEN_KEY
+    health_projector   PROPRIO_TOKEN_KEY, ("observation", "health") [.., 7]
+                       (absent when config.use_health=False)  -> PROPRIO_TOKEN_KEY
+    action_head        TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY, PROPRIO_TOKEN_KEY
+                                                              -> NORMALIZED_CHUNK_KEY [.., 8, 7]
+    unnormalize_action NORMALIZED_CHUNK_KEY                   -> ("vla_action", "chunk") [.., 8, 7]
+
+Only NORMALIZED_CHUNK_KEY and ("vla_action", "chunk") (env units) are written back to the
+input; the intermediate features stay internal, so rollouts do not store them. The BC loss
+compares NORMALIZED_CHUNK_KEY with ``normalize_action(dataset chunk)``.
+
+In an env: ``MultiStepActorWrapper(policy, n_steps=8)`` on a batched env with ``InitTracker``
+(torchrl 0.14.1's wrapper breaks on batch_size [] envs: its re-plan mask adds a batch dim), or
+``TransformedEnv(env, MultiAction.from_vla(stack_rewards=False))``, which works for both. Call
+``policy.eval()`` first: in training mode the head adds its stem noise. Calling the policy on a
+dataset batch overwrites that batch's ("vla_action", "chunk"): read the target first.
+"""
+
+import json
+import os
+import uuid
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+
+from hvla.keys import ACTION_CHUNK_KEY, CAMERAS, HEALTH_KEY, INSTRUCTION_KEY, STATE_KEY, image_key
+from hvla.modules.action_head import BridgeAttentionActionHead
+from hvla.modules.backbones import build_backbone
+from hvla.modules.configs import HealthVLAConfig
+from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, feature_statistics
+from hvla.modules.projectors import HealthProjector, ProprioProjector
+
+#: The head's prediction in normalised action space (a root key: ``vla_action`` takes only ``chunk``).
+NORMALIZED_CHUNK_KEY: NestedKey = "normalized_action_chunk"
+NORMALIZED_STATE_KEY: NestedKey = ("policy_features", "normalized_state")
+TASK_FEATURES_KEY: NestedKey = ("policy_features", "task")
+ACTION_QUERY_FEATURES_KEY: NestedKey = ("policy_features", "action_queries")
+PROPRIO_TOKEN_KEY: NestedKey = ("policy_features", "proprio_token")
+
+#: Fine-tuning default (the paper): only the Health Projector and the action queries train.
+PAPER_TRAINABLE_GROUPS: tuple[str, ...] = ("health_projector", "action_queries")
+CONFIG_FILE = "config.json"
+FORMAT_VERSION = 1
+
+
+class HealthConditionedVLA(TensorDictSequential):
+    """Health-conditioned VLA policy (or, with ``config.use_health=False``, its health-blind twin)."""
+
+    def __init__(self, config: HealthVLAConfig | None = None) -> None:
+        config = config if config is not None else HealthVLAConfig()
+        backbone = build_backbone(config.backbone)
+        head = config.head
+        if (backbone.width, backbone.num_layers) != (head.width, head.num_blocks):
+            raise ValueError(
+                f"head (width {head.width}, {head.num_blocks} blocks) does not fit the backbone "
+                f"(width {backbone.width}, {backbone.num_layers} layers): head block i reads layer i + 1"
+            )
+        stages: OrderedDict[str, TensorDictModule] = OrderedDict()
+        stages["normalize_state"] = TensorDictModule(
+            BoundsQ99Normalizer(config.state_dim), in_keys=[STATE_KEY], out_keys=[NORMALIZED_STATE_KEY]
+        )
+        stages["backbone"] = TensorDictModule(
+            backbone,
+            in_keys=[*(image_key(camera) for camera in CAMERAS), INSTRUCTION_KEY],
+            out_keys=[TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY],
+        )
+        stages["proprio_projector"] = TensorDictModule(
+            ProprioProjector(config.state_dim, head.width), in_keys=[NORMALIZED_STATE_KEY], out_keys=[PROPRIO_TOKEN_KEY]
+        )
+        if config.use_health:
+            stages["health_projector"] = TensorDictModule(
+                HealthProjector(config.health_hidden_dim, head.width),
+                in_keys=[PROPRIO_TOKEN_KEY, HEALTH_KEY],
+                out_keys=[PROPRIO_TOKEN_KEY],
+            )
+        stages["action_head"] = TensorDictModule(
+            BridgeAttentionActionHead(head),
+            in_keys=[TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY, PROPRIO_TOKEN_KEY],
+            out_keys=[NORMALIZED_CHUNK_KEY],
+        )
+        stages["unnormalize_action"] = TensorDictModule(
+            BoundsQ99Normalizer(head.action_dim, config.unnormalized_action_dims, inverse=True),
+            in_keys=[NORMALIZED_CHUNK_KEY],
+            out_keys=[ACTION_CHUNK_KEY],
+        )
+        super().__init__(stages, selected_out_keys=[NORMALIZED_CHUNK_KEY, ACTION_CHUNK_KEY])
+        self.config = config
+
+    def stage(self, name: str) -> nn.Module:
+        """The plain ``nn.Module`` inside stage ``name`` (e.g. ``"backbone"``, ``"action_head"``)."""
+        if name not in self.module:
+            raise KeyError(f"no stage {name!r}; stages are {list(self.module)}")
+        return self.module[name].module
+
+    # -- normalisation ----------------------------------------------------------------------
+    def set_normalization_stats(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
+        """Set q01/q99 from dataset stats ``{"observation.state": {"q01", "q99", ..}, "action": {..}}``.
+
+        Other features and other statistics in ``stats`` are ignored.
+        """
+        state_q01, state_q99 = feature_statistics(stats, STATE_STATS_KEY)
+        action_q01, action_q99 = feature_statistics(stats, ACTION_STATS_KEY)
+        self.stage("normalize_state").set_statistics(state_q01, state_q99, STATE_STATS_KEY)
+        self.stage("unnormalize_action").set_statistics(action_q01, action_q99, ACTION_STATS_KEY)
+
+    def normalization_stats(self) -> dict[str, dict[str, torch.Tensor]]:
+        """The statistics in use, in the shape ``set_normalization_stats`` accepts."""
+        return {
+            key: {"q01": self.stage(name).q01.clone(), "q99": self.stage(name).q99.clone()}
+            for key, name in ((STATE_STATS_KEY, "normalize_state"), (ACTION_STATS_KEY, "unnormalize_action"))
+        }
+
+    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        """Env-unit actions [..., 7] -> the normalised space of NORMALIZED_CHUNK_KEY (BC targets)."""
+        return self.stage("unnormalize_action").normalize(action)
+
+    # -- fine-tuning ------------------------------------------------------------------------
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Every parameter in exactly one named group: the backbone's groups plus
+        ``proprio_projector``, ``health_projector`` (if used) and ``action_head``."""
+        groups = dict(self.stage("backbone").parameter_groups())
+        for name in ("proprio_projector", "health_projector", "action_head"):
+            if name in self.module:
+                groups[name] = list(self.stage(name).parameters())
+        return groups
+
+    def set_trainable(self, groups: Sequence[str] = PAPER_TRAINABLE_GROUPS) -> tuple[list[str], int]:
+        """Freeze all parameters except those of ``groups``; return (trainable names, count).
+
+        Frozen modules still pass gradients, so action queries train through the frozen backbone.
+        """
+        available = self.parameter_groups()
+        unknown = sorted(set(groups) - set(available))
+        if unknown:
+            raise ValueError(f"unknown parameter group(s) {unknown}; available: {sorted(available)}")
+        trainable = {id(p) for name in groups for p in available[name]}
+        names = []
+        for name, parameter in self.named_parameters():
+            parameter.requires_grad_(id(parameter) in trainable)
+            if parameter.requires_grad:
+                names.append(name)
+        count = sum(p.numel() for p in self.parameters() if p.requires_grad)
+        return names, count
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | os.PathLike) -> None:
+        """Write ``config.json`` and the weights (normalisation statistics included) to ``directory``.
+
+        Atomic: the weights go to a new uniquely named file, then ``config.json``, which names
+        that file, replaces the old one by rename. An interrupted save leaves the previous
+        checkpoint loadable; weight files no longer named are removed afterwards.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        weights_file = f"model-{uuid.uuid4().hex[:12]}.safetensors"
+        tensors = {name: value.detach().cpu().contiguous() for name, value in self.state_dict().items()}
+        _write_atomically(directory / weights_file, lambda path: save_file(tensors, path))
+        manifest = {"format_version": FORMAT_VERSION, "weights_file": weights_file, "config": self.config.to_dict()}
+        _write_atomically(directory / CONFIG_FILE, lambda path: path.write_text(json.dumps(manifest, indent=2)))
+        for stale in directory.glob("model-*.safetensors"):
+            if stale.name != weights_file:
+                stale.unlink()
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike) -> "HealthConditionedVLA":
+        """Load a ``save_pretrained`` checkpoint, in eval mode; mismatches raise ValueError naming them."""
+        directory = Path(directory)
+        manifest_path = directory / CONFIG_FILE
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"no {CONFIG_FILE} in {directory}")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{manifest_path} is not valid JSON: {err}") from err
+        if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{manifest_path}: expected format_version {FORMAT_VERSION}")
+        model = cls(HealthVLAConfig.from_dict(manifest.get("config")))
+        weights_path = directory / str(manifest.get("weights_file"))
+        if not weights_path.is_file():
+            raise FileNotFoundError(f"{manifest_path} names weights {weights_path.name}, which do not exist")
+        model.load_checked_state_dict(load_file(weights_path), source=str(weights_path))
+        return model.eval()
+
+    def load_checked_state_dict(self, tensors: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
+        """``load_state_dict`` that first lists every missing, unexpected and mis-shaped entry."""
+        expected = self.state_dict()
+        missing = sorted(set(expected) - set(tensors))
+        unexpected = sorted(set(tensors) - set(expected))
+        mismatched = {
+            name: (tuple(tensors[name].shape), tuple(value.shape))
+            for name, value in expected.items()
+            if name in tensors and tensors[name].shape != value.shape
+        }
+        problems = []
+        if missing:
+            problems.append(f"missing keys {_preview(missing)}")
+        if unexpected:
+            problems.append(f"unexpected keys {_preview(unexpected)}")
+        if mismatched:
+            shapes = [f"{name}: checkpoint {got} vs model {want}" for name, (got, want) in mismatched.items()]
+            problems.append(f"shape mismatch {_preview(shapes)}")
+        if problems:
+            raise ValueError(f"{source} does not match the model its config describes: " + "; ".join(problems))
+        self.load_state_dict(tensors)
+
+
+def _preview(items: list[str], limit: int = 5) -> str:
+    shown = ", ".join(items[:limit])
+    return f"[{shown}{f', ... ({len(items)} in all)' if len(items) > limit else ''}]"
+
+
+def _write_atomically(path: Path, write: Callable[[Path], Any]) -> None:
+    """Write via ``write(temp path)``, flush to disk, then rename onto ``path``."""
+    temp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        write(temp)
+        with open(temp, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temp, path)
+    finally:
+        temp.unlink(missing_ok=True)

@@ -1,0 +1,80 @@
+"""Small MLPs that map inputs to the backbone/head width: proprio, health and vision projectors."""
+
+import torch
+from torch import nn
+
+from hvla.health import NUM_JOINTS, validate_health
+
+
+def validate_health_batch(health: torch.Tensor) -> None:
+    """Raise ValueError naming the problem unless ``health`` is [..., 7] with values in [0, 1].
+
+    The tensor check is one reduction; only on failure is the first bad row handed to
+    ``hvla.health.validate_health`` for its per-joint message.
+    """
+    if not isinstance(health, torch.Tensor) or not health.is_floating_point():
+        raise ValueError(f"health must be a floating-point tensor [..., {NUM_JOINTS}], got {health!r}")
+    if health.ndim == 0 or health.shape[-1] != NUM_JOINTS:
+        raise ValueError(
+            f"health must have last dim {NUM_JOINTS} (one value per joint J0..J6), got shape {tuple(health.shape)}"
+        )
+    valid = (health >= 0) & (health <= 1)  # False for NaN too
+    if valid.all():
+        return
+    rows = health.reshape(-1, NUM_JOINTS)
+    first_bad = int(torch.nonzero(~valid.reshape(-1, NUM_JOINTS).all(-1))[0])
+    index = tuple(int(i) for i in torch.unravel_index(torch.tensor(first_bad), health.shape[:-1]))
+    validate_health(rows[first_bad].detach().cpu().double().numpy(), name=f"health{list(index)}")
+
+
+class ProprioProjector(nn.Module):
+    """Proprio state (normalised, [..., 8]) -> one token of width d: Linear -> GELU -> Linear."""
+
+    def __init__(self, state_dim: int, width: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(state_dim, width)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(width, width)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(state)))
+
+
+class HealthProjector(nn.Module):
+    """The paper's Health Projector: f_h = W2 GELU(W1 h + b1) + b2, added to the proprio token.
+
+    W2 and b2 start at zero, so f_h = 0 and the conditioned model reproduces the health-blind
+    one exactly until training moves them. At hidden = d = 896 it has
+    7*896 + 896 + 896*896 + 896 = 810,880 parameters. Health reaches the head only through the
+    adapter keys/values of the proprio token (token count unchanged).
+    """
+
+    def __init__(self, hidden_dim: int, width: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(NUM_JOINTS, hidden_dim)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_dim, width)
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+
+    def project(self, health: torch.Tensor) -> torch.Tensor:
+        """f_h for a validated health tensor [..., 7]."""
+        validate_health_batch(health)
+        return self.fc2(self.act(self.fc1(health.to(self.fc1.weight.dtype))))
+
+    def forward(self, proprio_token: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
+        return proprio_token + self.project(health)
+
+
+class VisionProjector(nn.Module):
+    """VLA-Adapter's fused-vision projector: Linear(v, 4v) -> GELU -> Linear(4v, d) -> GELU -> Linear(d, d)."""
+
+    def __init__(self, vision_width: int, width: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(vision_width, 4 * vision_width)
+        self.fc2 = nn.Linear(4 * vision_width, width)
+        self.fc3 = nn.Linear(width, width)
+        self.act = nn.GELU()
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        return self.fc3(self.act(self.fc2(self.act(self.fc1(patches)))))
