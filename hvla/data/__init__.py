@@ -1,0 +1,52 @@
+"""Recording and reading episodes as LeRobot v3 datasets.
+
+Features of a recorded frame (cameras are stored (H, W, 3), read back as float CHW in [0, 1]):
+``observation.images.agentview``, ``observation.images.wrist`` (video, or PNG images),
+``observation.state`` (8), ``observation.health`` (7), ``action`` (7), the task string, and
+per-frame constant episode metadata: ``meta.task_id``, ``meta.init_state_id``,
+``meta.init_health`` (7, health at the first step), ``meta.degraded_joint`` (0..6,
+``HEALTHY`` = -1, ``SEVERAL_JOINTS`` = -2), ``meta.weakness``, ``meta.source`` (``Source``:
+0 scripted, 1 teleop, 2 policy) and ``meta.success``.
+
+``meta/stats.json`` holds exact quantiles for state, health and action (see ``hvla.data.stats``).
+"""
+
+from hvla.data.configuration import DEFAULT_REPO_ID, RecordingConfig
+from hvla.data.features import (
+    CAMERA_FEATURES,
+    HEALTHY,
+    OBS_HEALTH,
+    SEVERAL_JOINTS,
+    EpisodeMetadata,
+    Source,
+    dataset_features,
+)
+from hvla.data.reading import POLICY_FEATURES, make_dataloader, open_training_dataset, read_episode_metadata
+from hvla.data.stats import (
+    QUANTILE_FEATURES,
+    compute_exact_quantiles,
+    load_quantile_stats,
+    write_exact_quantiles,
+)
+from hvla.data.writer import EpisodeWriter
+
+__all__ = [
+    "CAMERA_FEATURES",
+    "DEFAULT_REPO_ID",
+    "HEALTHY",
+    "OBS_HEALTH",
+    "POLICY_FEATURES",
+    "QUANTILE_FEATURES",
+    "SEVERAL_JOINTS",
+    "EpisodeMetadata",
+    "EpisodeWriter",
+    "RecordingConfig",
+    "Source",
+    "compute_exact_quantiles",
+    "dataset_features",
+    "load_quantile_stats",
+    "make_dataloader",
+    "open_training_dataset",
+    "read_episode_metadata",
+    "write_exact_quantiles",
+]

@@ -1,0 +1,113 @@
+"""Reading hvla datasets: training view with action chunks, DataLoader, per-episode metadata table."""
+
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as pa_ds
+from lerobot.datasets import LeRobotDataset, video_utils
+from lerobot.datasets.io_utils import load_info, load_tasks
+from lerobot.datasets.utils import INFO_PATH
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch.utils.data import DataLoader
+
+from hvla.data.configuration import DEFAULT_REPO_ID
+from hvla.data.features import (
+    CAMERA_FEATURES,
+    META_DEGRADED_JOINT,
+    META_INIT_HEALTH,
+    META_INIT_STATE_ID,
+    META_SOURCE,
+    META_SUCCESS,
+    META_TASK_ID,
+    META_WEAKNESS,
+    OBS_HEALTH,
+    Source,
+)
+from hvla.keys import CHUNK_SIZE
+
+#: What a health-conditioned policy reads from a dataset.
+POLICY_FEATURES: tuple[str, ...] = (*CAMERA_FEATURES.values(), OBS_STATE, OBS_HEALTH, ACTION)
+_EPISODE_COLUMNS: dict[str, str] = {
+    META_TASK_ID: "task_id",
+    META_INIT_STATE_ID: "init_state_id",
+    META_INIT_HEALTH: "init_health",
+    META_DEGRADED_JOINT: "degraded_joint",
+    META_WEAKNESS: "weakness",
+    META_SOURCE: "source",
+    META_SUCCESS: "success",
+}
+
+
+def open_training_dataset(
+    root: str | Path, chunk_size: int = CHUNK_SIZE, repo_id: str = DEFAULT_REPO_ID, **dataset_kwargs: Any
+) -> LeRobotDataset:
+    """A local dataset whose items carry ``action`` (chunk_size, 7) and ``action_is_pad``.
+
+    Chunks are padded at the true episode end: LeRobot repeats the last action there and sets
+    ``action_is_pad``. Raises ValueError when a feature of ``POLICY_FEATURES`` is missing.
+    """
+    info = load_info(_dataset_root(root))
+    missing = [name for name in POLICY_FEATURES if name not in info.features]
+    if missing:
+        raise ValueError(f"dataset at {root} lacks {missing}, needed by a health-conditioned policy")
+    delta_timestamps = {ACTION: [step / info.fps for step in range(chunk_size)]}
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta_timestamps, **dataset_kwargs)
+
+
+def make_dataloader(
+    dataset: LeRobotDataset, batch_size: int, num_workers: int = 0, shuffle: bool = True, **loader_kwargs: Any
+) -> DataLoader:
+    """A DataLoader whose workers are forked and open their own video decoders.
+
+    Importing TorchRL makes "spawn" the global start method, and spawned workers re-import torch
+    (seconds each on 2 cores) and re-run an unguarded main script, so workers are forked unless
+    ``multiprocessing_context`` says otherwise. Forked workers inherit LeRobot's process-wide
+    torchcodec decoder cache, and a decoder the parent already used can crash there ("Could not
+    push packet to decoder"), so each worker empties its copy first, then runs ``worker_init_fn``.
+    """
+    if num_workers > 0:
+        loader_kwargs.setdefault("multiprocessing_context", "fork")
+        loader_kwargs["worker_init_fn"] = partial(_init_worker, loader_kwargs.get("worker_init_fn"))
+    return DataLoader(
+        dataset, batch_size=batch_size, num_workers=num_workers, shuffle=shuffle, **loader_kwargs
+    )
+
+
+def read_episode_metadata(root: str | Path) -> pd.DataFrame:
+    """One row per episode (index ``episode_index``): task, length and the ``meta.*`` values.
+
+    ``init_health`` holds float32 arrays; ``source`` is decoded to "scripted", "teleop" or "policy".
+    """
+    names = ["episode_index", "frame_index", "task_index", *_EPISODE_COLUMNS]
+    frames = read_frame_table(root, names).to_pandas()
+    episodes = frames[frames["frame_index"] == 0].set_index("episode_index").sort_index()
+    tasks = load_tasks(Path(root))
+    task_names = pd.Series(tasks.index, index=tasks["task_index"])
+    table = episodes[list(_EPISODE_COLUMNS)].rename(columns=_EPISODE_COLUMNS)
+    table.insert(0, "task", task_names[episodes["task_index"]].to_numpy())
+    table.insert(1, "length", frames.groupby("episode_index").size())
+    table["source"] = [Source(code).name.lower() for code in table["source"]]
+    return table
+
+
+def read_frame_table(root: str | Path, columns: list[str]) -> pa.Table:
+    """Some columns of every frame, read straight from the data parquet files."""
+    return pa_ds.dataset(_dataset_root(root) / "data", format="parquet").to_table(columns=columns)
+
+
+def _dataset_root(root: str | Path) -> Path:
+    """``root`` if it holds a LeRobot dataset, else a FileNotFoundError (not LeRobot's hub fallback)."""
+    root = Path(root)
+    if not (root / INFO_PATH).is_file():
+        raise FileNotFoundError(f"no LeRobot dataset at {root} (missing {INFO_PATH})")
+    return root
+
+
+def _init_worker(user_init: Callable[[int], None] | None, worker_id: int) -> None:
+    video_utils._default_decoder_cache.clear()
+    if user_init is not None:
+        user_init(worker_id)
