@@ -130,6 +130,11 @@ class DegradedArmEnv(EnvBase):
         out["done"] = torch.tensor([success or truncated])
         return out
 
+    @property
+    def elapsed_steps(self) -> int:
+        """Steps taken in the current episode (0 right after a reset)."""
+        return self._elapsed
+
     # -- helpers ------------------------------------------------------------------------------
     @staticmethod
     def _option(tensordict: TensorDictBase | None, key: str) -> int | None:

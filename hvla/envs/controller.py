@@ -29,7 +29,7 @@ class OSCGains:
         return 2.0 * np.sqrt(self.nullspace_kp)
 
 
-def _full_inertia(model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> None:
+def full_inertia(model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> None:
     """Dense joint-space inertia; ``mj_fullM`` takes ``data`` since MuJoCo 3.4, ``data.qM`` before."""
     if hasattr(data, "qM"):
         mujoco.mj_fullM(model, out, data.qM)
@@ -70,7 +70,7 @@ class OperationalSpaceController:
         n, g = self.num_joints, self.gains
         mujoco.mj_jacSite(self.model, data, self._jac[:3], self._jac[3:], self.site_id)
         jac = self._jac[:, :n]
-        _full_inertia(self.model, data, self._mass)
+        full_inertia(self.model, data, self._mass)
         mass = self._mass[:n, :n]
         mass_inv_jac_t = np.linalg.solve(mass, jac.T)
         # Operational-space inertia, lightly damped so it stays bounded near singular postures.

@@ -1,0 +1,298 @@
+"""A scripted pick-and-place expert with privileged state, health-aware or health-blind.
+
+It emits the same 7-D eef-delta actions a policy would, by proportional control towards a
+sequence of Cartesian waypoints: above the grasp point, the grasp (close), a lift, above the
+plate, the release (open), a retreat.
+
+The health-aware expert plans with the degraded arm: for each candidate plan (grasp point on
+the rim, gripper tilt, lift height) it solves inverse kinematics for every waypoint inside the
+*shrunk* joint ranges, checks that every weak joint can hold those postures against gravity,
+and takes the first plan that passes; it then follows the joint-space path
+between the IK solutions (through intermediate Cartesian waypoints), so the arm never asks a
+degraded joint for what it cannot do. The health-blind expert runs the nominal plan.
+"""
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hvla.envs.controller import full_inertia
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import TransformedEnv
+
+from hvla.envs.arm_env import DegradedArmEnv
+from hvla.envs.scene import BOWL, PANDA_TORQUE_LIMITS, PLATE_HEIGHT
+from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, ArmSim, quat_to_axis_angle, shrunk_joint_ranges
+from hvla.health import NUM_JOINTS
+from hvla.keys import ACTION_KEY
+
+GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A TCP goal pose, the gripper command while going there, and when to move on."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    gripper: float
+    tolerance: float = 0.01
+    max_steps: int = 40
+    hold_steps: int = 0
+
+
+@dataclass(frozen=True)
+class GraspCandidate:
+    """One way to do the task: where on the rim to grasp, how to tilt the hand, how high to carry."""
+
+    rim_angle: float
+    tilt: float
+    lift: float
+
+
+@dataclass
+class ExpertConfig:
+    health_aware: bool = True
+    #: Proportional gains from pose error to action units.
+    position_gain: float = 3.0
+    rotation_gain: float = 2.0
+    #: Candidate rim angles (around the bowl, 0 = +x), tilts of the hand and carry heights, in preference order.
+    rim_angles: tuple[float, ...] = tuple(np.deg2rad([-90, 90, -135, -45, 135, 45, 180, 0]))
+    tilts: tuple[float, ...] = tuple(np.deg2rad([0, 25, -25, 45]))
+    lifts: tuple[float, ...] = (0.12, 0.07, 0.18)
+    #: Share of the controller's corrective torque a weak joint may spend on holding up its sag.
+    torque_margin: float = 0.5
+    ik_tolerance: float = 0.006
+    joint_path_points: int = 3
+
+
+def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
+def _rotation_error(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Rotation vector (world frame) taking ``current`` to ``goal``."""
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, (goal @ current.T).ravel())
+    return quat_to_axis_angle(quat)
+
+
+class ScriptedExpert:
+    """Drives an :class:`~hvla.envs.sim.ArmSim` through one pick-and-place; call :meth:`reset` per episode."""
+
+    def __init__(self, sim: ArmSim, config: ExpertConfig | None = None) -> None:
+        self.sim = sim
+        self.config = config or ExpertConfig()
+        self._scratch = mujoco.MjData(sim.model)
+        self._waypoints: list[Waypoint] = []
+        self._index = 0
+        self._steps_here = 0
+        self._held = 0
+        self.plan: GraspCandidate | None = None
+        self.plan_feasible = False
+
+    # -- planning -----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Plan the episode from the current (just reset) simulation state."""
+        sim = self.sim
+        health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
+        ranges = shrunk_joint_ranges(health)
+        self._waypoints, self.plan, self.plan_feasible = [], None, False
+        fallback: tuple[float, list[Waypoint], GraspCandidate] | None = None
+        for candidate in self._candidates():
+            waypoints = self._waypoints_for(candidate)
+            residual, postures = self._solve_path(waypoints, ranges)
+            if residual < self.config.ik_tolerance and self._holds_against_gravity(postures, health):
+                self._waypoints, self.plan, self.plan_feasible = self._follow_joint_path(waypoints, postures), candidate, True
+                break
+            if fallback is None or residual < fallback[0]:
+                fallback = (residual, waypoints, candidate)
+            if not self.config.health_aware:
+                break
+        if self.plan is None:
+            _, self._waypoints, self.plan = fallback
+        self._index, self._steps_here, self._held = 0, 0, 0
+
+    def _candidates(self) -> list[GraspCandidate]:
+        c = self.config
+        return [GraspCandidate(a, t, h) for a in c.rim_angles for t in c.tilts for h in c.lifts]
+
+    def _waypoints_for(self, candidate: GraspCandidate) -> list[Waypoint]:
+        data = self.sim.data
+        bowl = data.xpos[self.sim._target_body].copy()
+        plate = data.xpos[self.sim._plate_body].copy()
+        home = data.site_xmat[self.sim._tcp].reshape(3, 3).copy()
+        radial = np.array([np.cos(candidate.rim_angle), np.sin(candidate.rim_angle), 0.0])
+        # Turn the hand about the vertical so that the fingers close across the rim (radially),
+        # by the smaller of the two turns that do it.
+        finger_axis = home[:, 1]
+        yaw = np.arctan2(radial[1], radial[0]) - np.arctan2(finger_axis[1], finger_axis[0])
+        yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+        grasp_rotation = _rotation_about(np.array([0, 0, 1.0]), yaw) @ home
+        tangent = np.cross([0, 0, 1.0], radial)
+        grasp_rotation = _rotation_about(tangent, candidate.tilt) @ grasp_rotation
+
+        grasp = bowl + radial * (BOWL.rim_radius - 0.004)
+        grasp[2] = bowl[2] + BOWL.height - 0.012
+        offset = grasp - bowl
+        release = plate + offset
+        release[2] = plate[2] + PLATE_HEIGHT + 0.02 + offset[2]
+        up = np.array([0.0, 0.0, 1.0])
+        carry = max(candidate.lift, grasp[2] + 0.06)
+        above_grasp = grasp + up * 0.08
+        return [
+            Waypoint(above_grasp, grasp_rotation, GRIPPER_OPEN, 0.01, 60),
+            Waypoint(grasp, grasp_rotation, GRIPPER_OPEN, 0.004, 30),
+            Waypoint(grasp, grasp_rotation, GRIPPER_CLOSE, 1.0, 10, hold_steps=8),
+            Waypoint(np.r_[grasp[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.015, 40),
+            Waypoint(np.r_[release[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.012, 60),
+            Waypoint(release, grasp_rotation, GRIPPER_CLOSE, 0.008, 30),
+            Waypoint(release, grasp_rotation, GRIPPER_OPEN, 1.0, 8, hold_steps=6),
+            Waypoint(release + up * 0.08, grasp_rotation, GRIPPER_OPEN, 0.02, 20),
+        ]
+
+    def _solve_path(self, waypoints: list[Waypoint], ranges: np.ndarray) -> tuple[float, list[np.ndarray]]:
+        """IK for each waypoint in turn (each seeded with the last); the worst pose residual and the postures."""
+        q = self.sim.data.qpos[:NUM_JOINTS].copy()
+        postures, worst = [], 0.0
+        for waypoint in waypoints:
+            q, residual = self._inverse_kinematics(waypoint.position, waypoint.rotation, q, ranges)
+            postures.append(q)
+            worst = max(worst, residual)
+        return worst, postures
+
+    def _inverse_kinematics(
+        self, position: np.ndarray, rotation: np.ndarray, q: np.ndarray, ranges: np.ndarray, iterations: int = 80
+    ) -> tuple[np.ndarray, float]:
+        """Damped least squares on the TCP pose, projected onto the joint ranges."""
+        model, data, site = self.sim.model, self._scratch, self.sim._tcp
+        data.qpos[:] = self.sim.data.qpos
+        jac = np.zeros((6, model.nv))
+        q = np.clip(q.copy(), ranges[:, 0], ranges[:, 1])
+        residual = np.inf
+        for _ in range(iterations):
+            data.qpos[:NUM_JOINTS] = q
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)  # the Jacobian reads cdof
+            error = np.concatenate(
+                [position - data.site_xpos[site], 0.3 * _rotation_error(rotation, data.site_xmat[site].reshape(3, 3))]
+            )
+            residual = float(np.linalg.norm(error))
+            if residual < 1e-4:
+                break
+            mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
+            j = jac[:, :NUM_JOINTS] * np.r_[np.ones(3), 0.3 * np.ones(3)][:, None]
+            step = j.T @ np.linalg.solve(j @ j.T + 1e-4 * np.eye(6), error)
+            q = np.clip(q + step, ranges[:, 0], ranges[:, 1])
+        return q, residual
+
+    def _holds_against_gravity(self, postures: list[np.ndarray], health: np.ndarray) -> bool:
+        """Every posture can be held by the degraded motors under the (health-blind) controller.
+
+        A motor at health h delivers h times the commanded torque, so of the gravity torque g the
+        controller compensates only h g; the sag (1 - h) g must be made up by the controller's
+        corrective term, itself scaled by h. That term is at most about kp (J^T Lambda) e_max with
+        the largest pose error a single action can ask for (0.05 m, 0.5 rad). The command also
+        saturates at the motor limit: g / h must stay below it.
+        """
+        model, data, site = self.sim.model, self._scratch, self.sim._tcp
+        weak = health < 1.0
+        if not weak.any():
+            return True
+        gains = self.sim.controller.gains
+        largest_error = np.r_[POSITION_SCALE * np.ones(3), ROTATION_SCALE * np.ones(3)]
+        jac, mass = np.zeros((6, model.nv)), np.zeros((model.nv, model.nv))
+        data.qvel[:] = 0
+        for q in postures:
+            data.qpos[:NUM_JOINTS] = q
+            mujoco.mj_forward(model, data)
+            gravity = np.abs(data.qfrc_bias[:NUM_JOINTS])
+            mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
+            full_inertia(model, data, mass)
+            j = jac[:, :NUM_JOINTS]
+            task_inertia = np.linalg.inv(j @ np.linalg.solve(mass[:NUM_JOINTS, :NUM_JOINTS], j.T) + 1e-6 * np.eye(6))
+            corrective = gains.kp * np.abs(j.T @ task_inertia) @ largest_error
+            sag = (1.0 - health) * gravity
+            if np.any(sag[weak] > self.config.torque_margin * health[weak] * corrective[weak]):
+                return False
+            if np.any(gravity > health * np.asarray(PANDA_TORQUE_LIMITS)):
+                return False
+        return True
+
+    def _follow_joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[Waypoint]:
+        """Insert the Cartesian poses of joint-space interpolation between consecutive IK solutions."""
+        model, data, site = self.sim.model, self._scratch, self.sim._tcp
+        path: list[Waypoint] = []
+        previous = self.sim.data.qpos[:NUM_JOINTS].copy()
+        for waypoint, q in zip(waypoints, postures, strict=True):
+            if np.linalg.norm(waypoint.position - (path[-1].position if path else waypoint.position)) > 0.05:
+                for fraction in np.linspace(0, 1, self.config.joint_path_points + 2)[1:-1]:
+                    data.qpos[:NUM_JOINTS] = previous + fraction * (q - previous)
+                    mujoco.mj_kinematics(model, data)
+                    path.append(
+                        Waypoint(data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy(), waypoint.gripper, 0.03, 15)
+                    )
+            path.append(waypoint)
+            previous = q
+        return path
+
+    # -- acting -------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self._index >= len(self._waypoints)
+
+    def act(self) -> np.ndarray:
+        """The next action, in [-1, 1]^7."""
+        data, site = self.sim.data, self.sim._tcp
+        if self.done:
+            waypoint = self._waypoints[-1]
+        else:
+            waypoint = self._waypoints[self._index]
+        error = waypoint.position - data.site_xpos[site]
+        action = np.zeros(7)
+        action[:3] = np.clip(self.config.position_gain * error / POSITION_SCALE, -1, 1)
+        rotation = _rotation_error(waypoint.rotation, data.site_xmat[site].reshape(3, 3))
+        action[3:6] = np.clip(self.config.rotation_gain * rotation / ROTATION_SCALE, -1, 1)
+        action[6] = waypoint.gripper
+        if not self.done:
+            self._advance(float(np.linalg.norm(error)), waypoint)
+        return action
+
+    def _advance(self, distance: float, waypoint: Waypoint) -> None:
+        self._steps_here += 1
+        arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps
+        if arrived:
+            self._held += 1
+        if arrived and self._held > waypoint.hold_steps:
+            self._index += 1
+            self._steps_here, self._held = 0, 0
+
+
+class ExpertPolicy(TensorDictModuleBase):
+    """The expert as a TorchRL policy for ``env.rollout`` / collectors: writes ``"action"``.
+
+    It reads privileged state from the env's simulation, so it must live in the same process
+    as the env (one expert per worker, never across a ``ParallelEnv``). It replans whenever the
+    env has just been reset.
+    """
+
+    in_keys: list = []
+    out_keys: list = [ACTION_KEY]
+
+    def __init__(self, env: "DegradedArmEnv | TransformedEnv", config: ExpertConfig | None = None) -> None:
+        super().__init__()
+        self.env = env.base_env if isinstance(env, TransformedEnv) else env
+        self.expert = ScriptedExpert(self.env.sim, config)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.env.elapsed_steps == 0:
+            self.expert.reset()
+        tensordict.set(ACTION_KEY, torch.as_tensor(self.expert.act(), dtype=torch.float32))
+        return tensordict
