@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase, InitTracker, MultiAction, TransformedEnv
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
@@ -572,3 +573,36 @@ def test_rollout_with_multiaction_executes_whole_chunks(batch_size):
     assert len(calls) == 3 and len(env.base_env.executed) == 3 * CHUNK_SIZE
     executed = torch.stack(env.base_env.executed, dim=-2).unflatten(-2, (3, CHUNK_SIZE))
     assert torch.equal(executed, rollout[ACTION_CHUNK_KEY])
+
+
+class _CountingChunkPolicy(torch.nn.Module):
+    """Chunk k of call n is filled with 100 n + k: the executed actions show when it was queried."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        steps = torch.arange(8, dtype=torch.float32).reshape(8, 1).expand(8, 7)
+        return (100 * self.calls + steps).expand(*state.shape[:-1], 8, 7).clone()
+
+
+def test_chunked_policy_runs_chunks_open_loop_and_replans_at_reset():
+    from hvla.envs import DegradedArmEnv
+    from hvla.modules import ChunkedPolicy
+
+    counting = _CountingChunkPolicy()
+    policy = ChunkedPolicy(TensorDictModule(counting, in_keys=[("observation", "state")], out_keys=[ACTION_CHUNK_KEY]))
+    env = TransformedEnv(DegradedArmEnv(task_id=2, cameras=(), seed=0, max_episode_steps=10), InitTracker())
+    # Record the actions the policy emits (the env clips them, so read them from the policy's output).
+    emitted = []
+    td = env.reset()
+    for _ in range(20):
+        td = policy(td)
+        emitted.append(td["action"][0].item())
+        td = env.step_and_maybe_reset(td)[1]
+    env.close()
+    # Episode 1: steps 0-7 from call 1, steps 8-9 from call 2; the reset at step 10 re-queries.
+    assert emitted[:10] == [100, 101, 102, 103, 104, 105, 106, 107, 200, 201]
+    assert emitted[10:20] == [300, 301, 302, 303, 304, 305, 306, 307, 400, 401]

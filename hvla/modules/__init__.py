@@ -2,6 +2,7 @@
 ``HealthConditionedVLA`` policy that composes them as TensorDictModules."""
 
 from hvla.modules.action_head import BridgeAttentionActionHead, BridgeAttentionBlock, RotaryEmbedding
+from hvla.modules.chunking import ChunkedPolicy
 from hvla.modules.backbones import CompactVLBackbone, HashingTokenizer, PatchEncoder, Qwen2VLABackbone
 from hvla.modules.configs import (
     ActionHeadConfig,
@@ -28,6 +29,7 @@ __all__ = [
     "BoundsQ99Normalizer",
     "BridgeAttentionActionHead",
     "BridgeAttentionBlock",
+    "ChunkedPolicy",
     "CompactBackboneConfig",
     "CompactVLBackbone",
     "HashingTokenizer",

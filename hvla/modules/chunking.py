@@ -1,0 +1,69 @@
+"""Open-loop execution of action chunks, one action per env step (the paper runs all 8 before re-querying).
+
+TorchRL's ``MultiStepActorWrapper`` does this with the cache in the TensorDict, but in torchrl
+0.14.1 it breaks on ``batch_size=[]`` envs (its re-plan mask adds a batch dimension).
+``ChunkedPolicy`` keeps the cache in the module instead: use one per env (or batched env)
+stream, in the process that steps it.
+"""
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from hvla.keys import ACTION_CHUNK_KEY, ACTION_KEY
+
+
+class ChunkedPolicy(TensorDictModuleBase):
+    """Wraps a chunk-predicting policy into a per-step one.
+
+    Queries ``policy`` for rows whose episode just started (``init_key``, written by TorchRL's
+    ``InitTracker``) or whose chunk is used up, and writes the next action of each row's chunk
+    to ``action_key``.
+    """
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        chunk_key: NestedKey = ACTION_CHUNK_KEY,
+        action_key: NestedKey = ACTION_KEY,
+        init_key: NestedKey = "is_init",
+    ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.chunk_key, self.action_key, self.init_key = chunk_key, action_key, init_key
+        self.in_keys = [*policy.in_keys, init_key]
+        self.out_keys = [action_key]
+        self._chunk: torch.Tensor | None = None
+        self._next: torch.Tensor | None = None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        is_init = tensordict.get(self.init_key, None)
+        if is_init is None:
+            raise KeyError(f"ChunkedPolicy needs {self.init_key!r}: add torchrl's InitTracker to the env")
+        replan = is_init.reshape(batch)
+        if self._chunk is None or self._chunk.shape[: len(batch)] != batch:
+            replan = torch.ones(batch, dtype=torch.bool)
+        else:
+            replan = replan | (self._next >= self._chunk.shape[len(batch)])
+        if replan.any():
+            chunk = self._query(tensordict, replan)
+            if self._chunk is None or self._chunk.shape != chunk.shape:
+                self._chunk, self._next = chunk.clone(), torch.zeros(batch, dtype=torch.long)
+            else:
+                self._chunk[replan] = chunk[replan] if batch else chunk
+                self._next[replan] = 0
+        index = self._next.reshape(*batch, 1, 1).expand(*batch, 1, self._chunk.shape[-1])
+        tensordict.set(self.action_key, self._chunk.gather(len(batch), index).squeeze(len(batch)))
+        self._next = self._next + 1
+        return tensordict
+
+    @torch.no_grad()
+    def _query(self, tensordict: TensorDictBase, replan: torch.Tensor) -> torch.Tensor:
+        inputs = tensordict.select(*self.policy.in_keys, strict=False)
+        if not tensordict.batch_size or replan.all():
+            return self.policy(inputs).get(self.chunk_key)
+        chunk = torch.zeros_like(self._chunk)
+        chunk[replan] = self.policy(inputs[replan]).get(self.chunk_key)
+        return chunk
