@@ -1,0 +1,181 @@
+"""Collection plans (which episodes to record) and a resumable, parallel collector.
+
+A plan is a list of :class:`EpisodeSpec`: task, init state and health of each episode, fixed
+when the plan is built, so that a run is reproducible and can resume: every finished episode
+(saved or discarded) is appended to ``<root>/collection_log.jsonl``, and a re-run skips the
+specs found there. Episodes come from the scripted expert (health-aware by default) or from a
+policy checkpoint (source = policy), in worker processes that each own an env.
+"""
+
+import json
+import multiprocessing
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tensordict import TensorDictBase
+from tqdm import tqdm
+
+from hvla.data.features import HEALTHY, SEVERAL_JOINTS, EpisodeMetadata, Source
+from hvla.data.writer import EpisodeWriter
+from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
+from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS
+from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
+
+LOG_NAME = "collection_log.jsonl"
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode to record: where it starts and with which health."""
+
+    task_id: int
+    init_state_id: int
+    health: tuple[float, ...]
+
+    @classmethod
+    def make(cls, task_id: int, init_state_id: int, health: np.ndarray) -> "EpisodeSpec":
+        return cls(int(task_id), int(init_state_id) % INIT_STATES_PER_TASK, tuple(float(h) for h in validate_health(health)))
+
+    def metadata(self, source: Source) -> EpisodeMetadata:
+        """Dataset metadata: which joint is degraded (or healthy / several) and how much."""
+        weakness = 1.0 - np.asarray(self.health)
+        degraded = np.flatnonzero(weakness > 0)
+        joint = HEALTHY if degraded.size == 0 else int(degraded[0]) if degraded.size == 1 else SEVERAL_JOINTS
+        return EpisodeMetadata(
+            task_id=self.task_id,
+            init_state_id=self.init_state_id,
+            source=source,
+            degraded_joint=joint,
+            weakness=float(weakness.max()) if degraded.size else 0.0,
+        )
+
+
+def healthy_plan(episodes_per_task: int, first_init_state: int = 0) -> list[EpisodeSpec]:
+    """``episodes_per_task`` healthy episodes of every task."""
+    return [
+        EpisodeSpec.make(task, first_init_state + k, np.ones(NUM_JOINTS))
+        for task in range(NUM_TASKS)
+        for k in range(episodes_per_task)
+    ]
+
+
+def grid_plan(
+    episodes_per_cell: int,
+    weakness_levels: Iterable[float] = PAPER_WEAKNESS_LEVELS,
+    joints: Iterable[int] = range(NUM_JOINTS),
+    tasks: Iterable[int] = range(NUM_TASKS),
+) -> list[EpisodeSpec]:
+    """Every task x joint x weakness level, ``episodes_per_cell`` episodes each (init states 0, 1, ...)."""
+    return [
+        EpisodeSpec.make(task, k, health_from_weakness(joint, level))
+        for task in tasks
+        for joint in joints
+        for level in weakness_levels
+        for k in range(episodes_per_cell)
+    ]
+
+
+def paper_plan() -> list[EpisodeSpec]:
+    """The paper's dataset shape: every joint x level with 2 episodes (tasks in turn), plus 50 healthy."""
+    degraded = [
+        EpisodeSpec.make(index % NUM_TASKS, index // NUM_TASKS, health_from_weakness(joint, level))
+        for index, (joint, level) in enumerate(
+            (joint, level) for joint in range(NUM_JOINTS) for level in PAPER_WEAKNESS_LEVELS for _ in range(2)
+        )
+    ]
+    return degraded + healthy_plan(5, first_init_state=10)
+
+
+def random_plan(
+    episodes: int,
+    max_degraded_joints: int = 1,
+    weakness_range: tuple[float, float] = (0.2, 0.95),
+    healthy_fraction: float = 0.1,
+    seed: int = 0,
+) -> list[EpisodeSpec]:
+    """Random tasks, init states and health: 1..``max_degraded_joints`` joints at continuous weakness."""
+    rng = np.random.default_rng(seed)
+    specs = []
+    for _ in range(episodes):
+        health = np.ones(NUM_JOINTS)
+        if rng.random() >= healthy_fraction:
+            count = rng.integers(1, max_degraded_joints + 1)
+            joints = rng.choice(NUM_JOINTS, size=count, replace=False)
+            health[joints] = 1.0 - rng.uniform(*weakness_range, size=count)
+        specs.append(EpisodeSpec.make(rng.integers(NUM_TASKS), rng.integers(INIT_STATES_PER_TASK), health))
+    return specs
+
+
+# -- running episodes ------------------------------------------------------------------------
+#: Builds, inside a worker, the function that plays one episode and returns its [T] rollout.
+EpisodeRunnerFactory = Callable[[], Callable[[EpisodeSpec], TensorDictBase]]
+
+_runner: Callable[[EpisodeSpec], TensorDictBase] | None = None
+
+
+def _init_worker(factory: EpisodeRunnerFactory) -> None:
+    global _runner
+    _runner = factory()
+
+
+def _run_in_worker(spec: EpisodeSpec) -> tuple[EpisodeSpec, TensorDictBase]:
+    return spec, _runner(spec)
+
+
+def _episodes(
+    specs: list[EpisodeSpec], factory: EpisodeRunnerFactory, workers: int
+) -> Iterator[tuple[EpisodeSpec, TensorDictBase]]:
+    if workers <= 1:
+        run = factory()
+        for spec in specs:
+            yield spec, run(spec)
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(factory,)) as pool:
+        try:
+            yield from pool.map(_run_in_worker, specs)
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def completed_specs(root: Path) -> set[EpisodeSpec]:
+    """Specs already recorded (saved or discarded) in an earlier run."""
+    log = Path(root) / LOG_NAME
+    if not log.is_file():
+        return set()
+    done = set()
+    for line in log.read_text().splitlines():
+        if line.strip():
+            entry = json.loads(line)["spec"]
+            done.add(EpisodeSpec(entry["task_id"], entry["init_state_id"], tuple(entry["health"])))
+    return done
+
+
+def collect(
+    specs: list[EpisodeSpec],
+    writer: EpisodeWriter,
+    factory: EpisodeRunnerFactory,
+    source: Source,
+    workers: int = 1,
+) -> dict[str, int]:
+    """Play and record every spec not yet in the log; returns counts of saved / discarded / skipped / successful."""
+    done = completed_specs(writer.config.root)
+    todo = [spec for spec in specs if spec not in done]
+    counts = {"saved": 0, "discarded": 0, "skipped": len(specs) - len(todo), "successful": 0}
+    log = writer.config.root / LOG_NAME
+    progress = tqdm(total=len(todo), desc="collecting", unit="episode")
+    for spec, rollout in _episodes(todo, factory, workers):
+        index = writer.add_episode(rollout, spec.metadata(source))
+        success = bool(rollout["next", "success"].any())
+        counts["saved" if index is not None else "discarded"] += 1
+        counts["successful"] += success
+        with open(log, "a") as handle:
+            handle.write(json.dumps({"spec": asdict(spec), "episode": index, "success": success}) + "\n")
+        progress.update()
+        progress.set_postfix(success=f"{counts['successful'] / (counts['saved'] + counts['discarded']):.0%}")
+    progress.close()
+    return counts

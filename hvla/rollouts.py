@@ -1,0 +1,64 @@
+"""Play one episode of the degraded arm with the scripted expert or a policy checkpoint.
+
+The runners are picklable recipes: calling one (inside a worker process) builds its env and agent
+once and returns a function ``spec -> [T] rollout`` that plays the episode the spec describes
+(task, init state, health) until success or the episode limit.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import InitTracker, TransformedEnv
+
+from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv
+from hvla.expert import ExpertConfig, ExpertPolicy
+from hvla.keys import CAMERAS
+from hvla.modules import ChunkedPolicy, HealthConditionedVLA
+
+
+class EpisodeStart(Protocol):
+    task_id: int
+    init_state_id: int
+    health: tuple[float, ...]
+
+
+def play(env: DegradedArmEnv | TransformedEnv, policy, start: EpisodeStart, max_steps: int = MAX_EPISODE_STEPS) -> TensorDictBase:
+    """Reset ``env`` to ``start`` and roll ``policy`` out until done."""
+    reset = TensorDict(
+        task_id=torch.tensor(start.task_id),
+        init_state_id=torch.tensor(start.init_state_id),
+        health=torch.tensor(start.health, dtype=torch.float32),
+    )
+    with torch.no_grad():
+        return env.rollout(max_steps, policy, tensordict=env.reset(reset), auto_reset=False)
+
+
+@dataclass(frozen=True)
+class ExpertEpisodes:
+    """Episodes of the scripted expert (health-aware unless ``health_aware=False``)."""
+
+    health_aware: bool = True
+    image_size: int = 128
+    cameras: tuple[str, ...] = CAMERAS
+
+    def __call__(self):
+        env = DegradedArmEnv(image_size=self.image_size, cameras=self.cameras)
+        policy = ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
+        return lambda start: play(env, policy, start)
+
+
+@dataclass(frozen=True)
+class PolicyEpisodes:
+    """Episodes of a ``HealthConditionedVLA`` checkpoint, its chunks executed open-loop."""
+
+    checkpoint: Path
+    image_size: int = 128
+
+    def __call__(self):
+        torch.set_num_threads(1)
+        env = TransformedEnv(DegradedArmEnv(image_size=self.image_size), InitTracker())
+        policy = ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
+        return lambda start: play(env, policy, start)

@@ -1,0 +1,78 @@
+"""Record episodes of the degraded arm into a local LeRobot v3 dataset.
+
+    python recipes/collect.py                                  # the paper's plan with the expert
+    python recipes/collect.py --plan grid --episodes-per-cell 20 --root outputs/data/grid
+    python recipes/collect.py --plan random --episodes 2000 --max-joints 3
+    python recipes/collect.py --plan healthy --episodes-per-task 50 --keep-only-successful
+    python recipes/collect.py --policy outputs/checkpoints/base --plan healthy   # source = policy
+
+Plans (see hvla/data/collection.py): ``paper`` (every joint x weakness level, 2 episodes each,
+plus 50 healthy), ``grid`` (task x joint x level x N), ``random`` (random single- or multi-joint
+health), ``healthy`` (N per task). Re-running the same command resumes: episodes already in
+``<root>/collection_log.jsonl`` are skipped. Ctrl-C leaves a dataset that opens.
+"""
+
+import argparse
+import time
+from pathlib import Path
+
+import hvla  # noqa: F401  (headless rendering)
+from hvla.data import EpisodeWriter, RecordingConfig, Source
+from hvla.data.collection import collect, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.rollouts import ExpertEpisodes, PolicyEpisodes
+
+
+def build_plan(args: argparse.Namespace):
+    if args.plan == "paper":
+        return paper_plan()
+    if args.plan == "grid":
+        return grid_plan(args.episodes_per_cell)
+    if args.plan == "random":
+        return random_plan(args.episodes, args.max_joints, seed=args.seed)
+    return healthy_plan(args.episodes_per_task)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", type=Path, default=Path("outputs/data/expert_paper"))
+    parser.add_argument("--plan", choices=["paper", "grid", "random", "healthy"], default="paper")
+    parser.add_argument("--episodes-per-cell", type=int, default=2)
+    parser.add_argument("--episodes-per-task", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=500, help="random plan size")
+    parser.add_argument("--max-joints", type=int, default=1, help="random plan: up to this many degraded joints")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy", type=Path, default=None, help="record a checkpoint's rollouts instead of the expert's")
+    parser.add_argument("--health-blind", action="store_true", help="the expert ignores health when planning")
+    parser.add_argument("--keep-only-successful", action="store_true")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--images", action="store_true", help="store PNG images instead of video")
+    parser.add_argument("--workers", type=int, default=1)
+    args = parser.parse_args()
+
+    if args.policy is not None:
+        factory, source = PolicyEpisodes(args.policy, args.image_size), Source.POLICY
+    else:
+        factory, source = ExpertEpisodes(not args.health_blind, args.image_size), Source.SCRIPTED
+    config = RecordingConfig(
+        root=args.root,
+        image_size=(args.image_size, args.image_size),
+        use_videos=not args.images,
+        keep_only_successful=args.keep_only_successful,
+    )
+    plan = build_plan(args)
+    start = time.perf_counter()
+    with EpisodeWriter(config) as writer:
+        counts = collect(plan, writer, factory, source, args.workers)
+        total = writer.num_episodes
+    elapsed = time.perf_counter() - start
+    played = counts["saved"] + counts["discarded"]
+    print(
+        f"{args.plan} plan: {played} episodes played ({counts['successful']} successful), {counts['saved']} saved, "
+        f"{counts['discarded']} discarded, {counts['skipped']} already done; {total} episodes in {args.root}"
+    )
+    if played:
+        print(f"{played / elapsed:.2f} episodes/s ({elapsed:.0f} s, {args.workers} worker(s))")
+
+
+if __name__ == "__main__":
+    main()
