@@ -1,13 +1,20 @@
-"""Play one episode of the degraded arm with the scripted expert or a policy checkpoint.
+"""Play episodes of the degraded arm with the scripted expert or a policy checkpoint, in parallel.
 
 The runners are picklable recipes: calling one (inside a worker process) builds its env and agent
-once and returns a function ``spec -> [T] rollout`` that plays the episode the spec describes
-(task, init state, health) until success or the episode limit.
+once and returns a function ``start -> [T] rollout`` that plays the episode ``start`` describes
+(task, init state, health) until success or the episode limit. :func:`run_parallel` maps such a
+function over episode starts in worker processes; :func:`success_rates` summarises episodes.
 """
 
+import multiprocessing
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -62,3 +69,81 @@ class PolicyEpisodes:
         env = TransformedEnv(DegradedArmEnv(image_size=self.image_size), InitTracker())
         policy = ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
         return lambda start: play(env, policy, start)
+
+
+# -- running many episodes -------------------------------------------------------------------
+_worker_run: Callable[[Any], Any] | None = None
+
+
+def _init_worker(factory: Callable[[], Callable[[Any], Any]]) -> None:
+    global _worker_run
+    _worker_run = factory()
+
+
+def _run_in_worker(item: Any) -> Any:
+    return _worker_run(item)
+
+
+def run_parallel(items: Sequence[Any], factory: Callable[[], Callable[[Any], Any]], workers: int = 1) -> Iterator[tuple[Any, Any]]:
+    """Yield ``(item, factory()(item))`` in order, in ``workers`` spawned processes (in-process for 1)."""
+    if workers <= 1:
+        run = factory()
+        for item in items:
+            yield item, run(item)
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(factory,)) as pool:
+        try:
+            yield from zip(items, pool.map(_run_in_worker, items))
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What an evaluation keeps of an episode."""
+
+    success: bool
+    steps: int
+
+
+@dataclass(frozen=True)
+class Outcomes:
+    """Wraps a runner factory so that workers send back only each episode's :class:`Outcome`."""
+
+    episodes: Callable[[], Callable[[EpisodeStart], TensorDictBase]]
+
+    def __call__(self) -> Callable[[EpisodeStart], Outcome]:
+        run = self.episodes()
+
+        def outcome(start: EpisodeStart) -> Outcome:
+            rollout = run(start)
+            return Outcome(bool(rollout["next", "success"].any()), int(rollout.shape[0]))
+
+        return outcome
+
+
+def success_rates(
+    models: Mapping[str, Callable[[], Callable[[EpisodeStart], TensorDictBase]]],
+    starts: Sequence[EpisodeStart],
+    workers: int = 1,
+) -> pd.DataFrame:
+    """One row per (model, episode): task, degraded joint (-1 healthy), weakness, success, steps."""
+    rows = []
+    for name, episodes in models.items():
+        for start, outcome in run_parallel(list(starts), Outcomes(episodes), workers):
+            weakness = 1.0 - np.asarray(start.health)
+            degraded = np.flatnonzero(weakness > 0)
+            rows.append(
+                {
+                    "model": name,
+                    "task_id": start.task_id,
+                    "init_state_id": start.init_state_id,
+                    "joint": int(degraded[0]) if degraded.size == 1 else (-1 if degraded.size == 0 else -2),
+                    "weakness": float(weakness.max()),
+                    "success": outcome.success,
+                    "steps": outcome.steps,
+                }
+            )
+    return pd.DataFrame(rows)

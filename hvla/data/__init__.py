@@ -21,7 +21,13 @@ from hvla.data.features import (
     Source,
     dataset_features,
 )
-from hvla.data.reading import POLICY_FEATURES, make_dataloader, open_training_dataset, read_episode_metadata
+from hvla.data.reading import (
+    POLICY_FEATURES,
+    batch_to_tensordict,
+    make_dataloader,
+    open_training_dataset,
+    read_episode_metadata,
+)
 from hvla.data.stats import (
     QUANTILE_FEATURES,
     compute_exact_quantiles,
@@ -38,6 +44,7 @@ __all__ = [
     "POLICY_FEATURES",
     "QUANTILE_FEATURES",
     "SEVERAL_JOINTS",
+    "batch_to_tensordict",
     "EpisodeMetadata",
     "EpisodeWriter",
     "RecordingConfig",

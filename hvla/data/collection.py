@@ -8,9 +8,7 @@ policy checkpoint (source = policy), in worker processes that each own an env.
 """
 
 import json
-import multiprocessing
-from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,11 +16,13 @@ import numpy as np
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
+from hvla.data.configuration import RecordingConfig
 from hvla.data.features import HEALTHY, SEVERAL_JOINTS, EpisodeMetadata, Source
 from hvla.data.writer import EpisodeWriter
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS
 from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
+from hvla.rollouts import run_parallel
 
 LOG_NAME = "collection_log.jsonl"
 
@@ -109,37 +109,8 @@ def random_plan(
     return specs
 
 
-# -- running episodes ------------------------------------------------------------------------
 #: Builds, inside a worker, the function that plays one episode and returns its [T] rollout.
 EpisodeRunnerFactory = Callable[[], Callable[[EpisodeSpec], TensorDictBase]]
-
-_runner: Callable[[EpisodeSpec], TensorDictBase] | None = None
-
-
-def _init_worker(factory: EpisodeRunnerFactory) -> None:
-    global _runner
-    _runner = factory()
-
-
-def _run_in_worker(spec: EpisodeSpec) -> tuple[EpisodeSpec, TensorDictBase]:
-    return spec, _runner(spec)
-
-
-def _episodes(
-    specs: list[EpisodeSpec], factory: EpisodeRunnerFactory, workers: int
-) -> Iterator[tuple[EpisodeSpec, TensorDictBase]]:
-    if workers <= 1:
-        run = factory()
-        for spec in specs:
-            yield spec, run(spec)
-        return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(factory,)) as pool:
-        try:
-            yield from pool.map(_run_in_worker, specs)
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
 
 
 def completed_specs(root: Path) -> set[EpisodeSpec]:
@@ -168,7 +139,7 @@ def collect(
     counts = {"saved": 0, "discarded": 0, "skipped": len(specs) - len(todo), "successful": 0}
     log = writer.config.root / LOG_NAME
     progress = tqdm(total=len(todo), desc="collecting", unit="episode")
-    for spec, rollout in _episodes(todo, factory, workers):
+    for spec, rollout in run_parallel(todo, factory, workers):
         index = writer.add_episode(rollout, spec.metadata(source))
         success = bool(rollout["next", "success"].any())
         counts["saved" if index is not None else "discarded"] += 1
@@ -179,3 +150,17 @@ def collect(
         progress.set_postfix(success=f"{counts['successful'] / (counts['saved'] + counts['discarded']):.0%}")
     progress.close()
     return counts
+
+
+def ensure_dataset(
+    root: Path,
+    specs: list[EpisodeSpec],
+    factory: EpisodeRunnerFactory,
+    source: Source = Source.SCRIPTED,
+    keep_only_successful: bool = True,
+    workers: int = 1,
+) -> Path:
+    """The dataset at ``root`` with every spec recorded: collects what is missing (a no-op when complete)."""
+    with EpisodeWriter(RecordingConfig(root=Path(root), keep_only_successful=keep_only_successful)) as writer:
+        collect(specs, writer, factory, source, workers)
+    return Path(root)

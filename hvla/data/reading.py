@@ -11,7 +11,9 @@ import pyarrow.dataset as pa_ds
 from lerobot.datasets import LeRobotDataset, video_utils
 from lerobot.datasets.io_utils import load_info, load_tasks
 from lerobot.datasets.utils import INFO_PATH
+import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
+from tensordict import NonTensorStack, TensorDict
 from torch.utils.data import DataLoader
 
 from hvla.data.configuration import DEFAULT_REPO_ID
@@ -25,9 +27,10 @@ from hvla.data.features import (
     META_TASK_ID,
     META_WEAKNESS,
     OBS_HEALTH,
+    STEP_KEYS,
     Source,
 )
-from hvla.keys import CHUNK_SIZE
+from hvla.keys import ACTION_IS_PAD_KEY, CHUNK_SIZE, INSTRUCTION_KEY
 
 #: What a health-conditioned policy reads from a dataset.
 POLICY_FEATURES: tuple[str, ...] = (*CAMERA_FEATURES.values(), OBS_STATE, OBS_HEALTH, ACTION)
@@ -75,6 +78,22 @@ def make_dataloader(
     return DataLoader(
         dataset, batch_size=batch_size, num_workers=num_workers, shuffle=shuffle, **loader_kwargs
     )
+
+
+def batch_to_tensordict(batch: dict[str, Any]) -> TensorDict:
+    """A collated LeRobot batch in the canonical VLA layout the policy reads.
+
+    Cameras (float [B, 3, H, W] in [0, 1]), state, health and the action chunk [B, C, 7] go to
+    their step keys, the task strings to ``language_instruction``, ``action_is_pad`` stays.
+    """
+    missing = [name for name in (*STEP_KEYS, "task", ACTION_IS_PAD_KEY) if name not in batch]
+    if missing:
+        raise ValueError(f"batch lacks {missing}; open the dataset with open_training_dataset")
+    size = len(batch["task"])
+    out = TensorDict({key: batch[name] for name, key in STEP_KEYS.items()}, batch_size=[size])
+    out[ACTION_IS_PAD_KEY] = batch[ACTION_IS_PAD_KEY].to(torch.bool)
+    out[INSTRUCTION_KEY] = NonTensorStack(*batch["task"])
+    return out
 
 
 def read_episode_metadata(root: str | Path) -> pd.DataFrame:

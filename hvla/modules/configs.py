@@ -158,6 +158,10 @@ class HealthVLAConfig:
     state_dim: int = STATE_DIM
     #: Action dims passed through normalisation unchanged: the gripper (-1 open, +1 close).
     unnormalized_action_dims: tuple[int, ...] = (ACTION_DIM - 1,)
+    #: Image augmentation (``hvla.modules.augmentation``): crop area (0.9 in the paper, 1 = none)
+    #: and colour jitter, applied in training mode; eval mode takes the centre crop.
+    image_crop_area: float = 1.0
+    color_jitter: bool = False
 
     def __post_init__(self) -> None:
         bad = [d for d in self.unnormalized_action_dims if not 0 <= d < self.head.action_dim]
@@ -171,6 +175,8 @@ class HealthVLAConfig:
             backbone=Qwen2BackboneConfig(llm_path=llm_path),
             head=ActionHeadConfig.paper(),
             health_hidden_dim=PAPER_WIDTH,
+            image_crop_area=0.9,
+            color_jitter=True,
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -2,8 +2,10 @@
 
 Stages and keys (each stage is a TensorDictModule; take any of them into your own pipeline):
 
+    augment_images     ("observation", "image", cam)          -> AUGMENTED_IMAGE_KEY(cam)
+                       (training: random crop + jitter; eval: centre crop; see augmentation.py)
     normalize_state    ("observation", "state") [.., 8]      -> NORMALIZED_STATE_KEY
-    backbone           ("observation", "image", cam) uint8 [.., 3, H, W] for cam in CAMERAS,
+    backbone           AUGMENTED_IMAGE_KEY(cam) uint8 / float [.., 3, H, W] for cam in CAMERAS,
                        "language_instruction"                 -> TASK_FEATURES_KEY,
                                                                  ACTION_QUERY_FEATURES_KEY
     proprio_projector  NORMALIZED_STATE_KEY                   -> PROPRIO_TOKEN_KEY
@@ -40,6 +42,7 @@ from torch import nn
 
 from hvla.keys import ACTION_CHUNK_KEY, CAMERAS, HEALTH_KEY, INSTRUCTION_KEY, STATE_KEY, image_key
 from hvla.modules.action_head import BridgeAttentionActionHead
+from hvla.modules.augmentation import ImageAugmentation
 from hvla.modules.backbones import build_backbone
 from hvla.modules.configs import HealthVLAConfig
 from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, feature_statistics
@@ -51,6 +54,11 @@ NORMALIZED_STATE_KEY: NestedKey = ("policy_features", "normalized_state")
 TASK_FEATURES_KEY: NestedKey = ("policy_features", "task")
 ACTION_QUERY_FEATURES_KEY: NestedKey = ("policy_features", "action_queries")
 PROPRIO_TOKEN_KEY: NestedKey = ("policy_features", "proprio_token")
+
+
+def augmented_image_key(camera: str) -> NestedKey:
+    return ("policy_features", "image", camera)
+
 
 #: Fine-tuning default (the paper): only the Health Projector and the action queries train.
 PAPER_TRAINABLE_GROUPS: tuple[str, ...] = ("health_projector", "action_queries")
@@ -71,12 +79,17 @@ class HealthConditionedVLA(TensorDictSequential):
                 f"(width {backbone.width}, {backbone.num_layers} layers): head block i reads layer i + 1"
             )
         stages: OrderedDict[str, TensorDictModule] = OrderedDict()
+        stages["augment_images"] = TensorDictModule(
+            ImageAugmentation(config.image_crop_area, config.color_jitter),
+            in_keys=[image_key(camera) for camera in CAMERAS],
+            out_keys=[augmented_image_key(camera) for camera in CAMERAS],
+        )
         stages["normalize_state"] = TensorDictModule(
             BoundsQ99Normalizer(config.state_dim), in_keys=[STATE_KEY], out_keys=[NORMALIZED_STATE_KEY]
         )
         stages["backbone"] = TensorDictModule(
             backbone,
-            in_keys=[*(image_key(camera) for camera in CAMERAS), INSTRUCTION_KEY],
+            in_keys=[*(augmented_image_key(camera) for camera in CAMERAS), INSTRUCTION_KEY],
             out_keys=[TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY],
         )
         stages["proprio_projector"] = TensorDictModule(
@@ -195,6 +208,23 @@ class HealthConditionedVLA(TensorDictSequential):
             raise FileNotFoundError(f"{manifest_path} names weights {weights_path.name}, which do not exist")
         model.load_checked_state_dict(load_file(weights_path), source=str(weights_path))
         return model.eval()
+
+    @classmethod
+    def from_base(cls, base_directory: str | os.PathLike, **overrides: Any) -> "HealthConditionedVLA":
+        """A health-conditioned model initialised from a health-blind base checkpoint.
+
+        Every base weight (and its normalisation statistics) is copied; the new Health Projector
+        starts at zero, so the result predicts exactly what the base does. ``overrides`` change
+        fields of the config (e.g. ``health_hidden_dim``, ``image_crop_area``).
+        """
+        base = cls.from_pretrained(base_directory)
+        if base.config.use_health:
+            raise ValueError(f"{base_directory} is already health-conditioned; load it with from_pretrained")
+        config = HealthVLAConfig.from_dict({**base.config.to_dict(), **overrides, "use_health": True})
+        model = cls(config)
+        projector = {k: v for k, v in model.state_dict().items() if k.startswith("module.health_projector.")}
+        model.load_checked_state_dict({**base.state_dict(), **projector}, source=str(base_directory))
+        return model
 
     def load_checked_state_dict(self, tensors: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
         """``load_state_dict`` that first lists every missing, unexpected and mis-shaped entry."""

@@ -1,0 +1,5 @@
+"""Training objectives: L1 chunk behaviour cloning."""
+
+from hvla.objectives.bc import add_bc_targets, chunk_bc_loss
+
+__all__ = ["add_bc_targets", "chunk_bc_loss"]

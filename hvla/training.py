@@ -1,0 +1,239 @@
+"""Behaviour-cloning training loop shared by ``recipes/pretrain.py`` and ``recipes/bc_finetune.py``.
+
+Deterministic and resumable: batch ``k`` is a pure function of (seed, k), and a checkpoint holds
+the weights, the optimiser and scheduler state, the RNG state and the loss history, so a killed
+run resumed from its last checkpoint ends where an uninterrupted one would. Checkpoints are
+written to a fresh directory, then published by atomically replacing ``latest``; an interrupted
+save never damages the previous one.
+
+Layout of ``output_dir``: ``checkpoints/step-XXXXXXX/`` (model + ``trainer_state.pt``),
+``latest`` (name of the newest checkpoint), ``model/`` (the final model), ``logs/`` (TorchRL
+logger, CSV by default), ``loss_curve.png``.
+"""
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from safetensors.torch import load_file  # noqa: E402
+from torch.utils.data import Sampler  # noqa: E402
+from torchrl.record.loggers import get_logger  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from hvla.data import batch_to_tensordict, make_dataloader  # noqa: E402
+from hvla.modules import HealthConditionedVLA  # noqa: E402
+from hvla.objectives import add_bc_targets, chunk_bc_loss  # noqa: E402
+
+TRAINER_STATE = "trainer_state.pt"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings. ``paper()`` is the paper's fine-tuning recipe."""
+
+    steps: int = 2000
+    batch_size: int = 32
+    grad_accumulation: int = 1
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    #: The learning rate is multiplied by ``decay_factor`` from this optimiser step on (None: never).
+    decay_step: int | None = None
+    decay_factor: float = 0.1
+    grad_clip: float | None = 1.0
+    seed: int = 0
+    num_workers: int = 2
+    log_every: int = 20
+    checkpoint_every: int = 200
+
+    @classmethod
+    def paper(cls) -> "TrainConfig":
+        """AdamW 2e-4, 500 warm-up steps, x0.1 at 10K, 15K steps, batch 8 x 2 accumulation, clip 1.0."""
+        return cls(steps=15_000, batch_size=8, grad_accumulation=2, lr=2e-4, warmup_steps=500, decay_step=10_000)
+
+    def learning_rate_factor(self, step: int) -> float:
+        warmup = min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
+        decay = self.decay_factor if self.decay_step is not None and step >= self.decay_step else 1.0
+        return warmup * decay
+
+
+class StepBatchSampler(Sampler[list[int]]):
+    """Batches of a fresh permutation per epoch; batch ``k`` depends only on (seed, k), so it can start anywhere."""
+
+    def __init__(self, num_items: int, batch_size: int, seed: int, start: int, stop: int) -> None:
+        if num_items < batch_size:
+            raise ValueError(f"the dataset has {num_items} frames, fewer than one batch of {batch_size}")
+        self.num_items, self.batch_size, self.seed = num_items, batch_size, seed
+        self.start, self.stop = start, stop
+        self.per_epoch = num_items // batch_size
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        epoch, permutation = None, None
+        for index in range(self.start, self.stop):
+            if index // self.per_epoch != epoch:
+                epoch = index // self.per_epoch
+                permutation = torch.randperm(self.num_items, generator=torch.Generator().manual_seed(self.seed + epoch))
+            offset = (index % self.per_epoch) * self.batch_size
+            yield permutation[offset : offset + self.batch_size].tolist()
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    final_loss: float
+    model_dir: Path
+
+
+def train(
+    policy: HealthConditionedVLA,
+    dataset,
+    config: TrainConfig,
+    output_dir: str | os.PathLike,
+    trainable: Sequence[str] | None = None,
+    logger_type: str = "csv",
+) -> TrainResult:
+    """Train ``policy`` on ``dataset`` (from ``hvla.data.open_training_dataset``) with chunk L1 BC.
+
+    ``trainable`` names parameter groups to train (``policy.parameter_groups()``); None trains
+    everything. Resumes from ``output_dir/latest`` when it exists.
+    """
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    if trainable is None:
+        parameters = list(policy.parameters())
+        for parameter in parameters:
+            parameter.requires_grad_(True)
+    else:
+        policy.set_trainable(trainable)
+        parameters = [p for p in policy.parameters() if p.requires_grad]
+    loss_module = chunk_bc_loss(policy)
+    optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, config.learning_rate_factor)
+    history: list[tuple[int, float]] = []
+    step, rng_state = _resume(output_dir, policy, optimizer, scheduler, config, history)
+
+    logger = get_logger(logger_type, logger_name=str(output_dir / "logs"), experiment_name="train")
+    micro = config.grad_accumulation
+    sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, step * micro, config.steps * micro)
+    # batch_size=1 and shuffle=False are what DataLoader demands alongside a batch_sampler.
+    loader = make_dataloader(dataset, batch_size=1, shuffle=False, batch_sampler=sampler, num_workers=config.num_workers)
+    batches = iter(loader)  # draws the loader's base seed from torch's RNG: restore it afterwards
+    if rng_state is not None:
+        torch.set_rng_state(rng_state)
+    policy.train()
+    progress = tqdm(total=config.steps, initial=step, desc="training", unit="step")
+    running, micro_done = 0.0, 0
+    for batch in batches:
+        batch = add_bc_targets(batch_to_tensordict(batch), policy)
+        loss = loss_module(batch)["loss_bc"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
+        (loss / micro).backward()
+        running += loss.item() / micro
+        micro_done += 1
+        if micro_done < micro:
+            continue
+        if config.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        step += 1
+        history.append((step, running))
+        if step % config.log_every == 0 or step == config.steps:
+            logger.log_scalar("loss_bc", running, step=step)
+            logger.log_scalar("lr", scheduler.get_last_lr()[0], step=step)
+        progress.update()
+        progress.set_postfix(loss=f"{running:.4f}")
+        running, micro_done = 0.0, 0
+        if step % config.checkpoint_every == 0 or step == config.steps:
+            _save_checkpoint(output_dir, policy, optimizer, scheduler, config, step, history)
+    progress.close()
+    policy.eval()
+    model_dir = output_dir / "model"
+    policy.save_pretrained(model_dir)
+    plot_loss_curve(history, output_dir / "loss_curve.png")
+    return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
+
+
+def _save_checkpoint(output_dir, policy, optimizer, scheduler, config, step, history) -> None:
+    checkpoints = output_dir / "checkpoints"
+    name = f"step-{step:07d}"
+    staging = checkpoints / f".{name}.tmp"
+    shutil.rmtree(staging, ignore_errors=True)
+    policy.save_pretrained(staging)
+    state = {
+        "step": step,
+        "config": dataclasses.asdict(config),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "rng": torch.get_rng_state(),
+        "history": history,
+    }
+    torch.save(state, staging / TRAINER_STATE)
+    final = checkpoints / name
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(staging, final)
+    pointer = output_dir / ".latest.tmp"
+    pointer.write_text(name)
+    os.replace(pointer, output_dir / "latest")
+    for old in checkpoints.glob("step-*"):
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _resume(output_dir, policy, optimizer, scheduler, config, history) -> tuple[int, torch.Tensor | None]:
+    """Load the latest checkpoint into the given objects; returns its step and RNG state."""
+    pointer = output_dir / "latest"
+    if not pointer.is_file():
+        return 0, None
+    checkpoint = output_dir / "checkpoints" / pointer.read_text().strip()
+    state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
+    saved = dict(state["config"])
+    current = dataclasses.asdict(config)
+    differing = sorted(k for k in current if k not in ("steps", "num_workers") and saved.get(k) != current[k])
+    if differing:
+        raise ValueError(
+            f"{output_dir} holds a run with other settings ({', '.join(f'{k}: {saved.get(k)} vs {current[k]}' for k in differing)}); "
+            "use another output directory or the same settings"
+        )
+    manifest = json.loads((checkpoint / "config.json").read_text())
+    policy.load_checked_state_dict(load_file(checkpoint / manifest["weights_file"]), source=str(checkpoint))
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    history.extend(state["history"])
+    print(f"resuming {output_dir} from step {state['step']}")
+    return int(state["step"]), state["rng"]
+
+
+def plot_loss_curve(history: list[tuple[int, float]], path: Path) -> None:
+    """Training loss per optimiser step (and a moving average), as a PNG."""
+    if not history:
+        return
+    steps, losses = zip(*history, strict=True)
+    window = max(1, len(losses) // 50)
+    smooth = torch.tensor(losses).unfold(0, window, 1).mean(1).tolist() if len(losses) >= window else list(losses)
+    figure, axis = plt.subplots(figsize=(6, 3.5))
+    axis.plot(steps, losses, alpha=0.3, label="loss")
+    axis.plot(steps[window - 1 :], smooth, label=f"mean of {window}")
+    axis.set_xlabel("optimiser step")
+    axis.set_ylabel("L1 on normalised chunk")
+    axis.set_yscale("log")
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)

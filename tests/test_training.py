@@ -1,0 +1,148 @@
+"""Chunk BC training: the loss falls, only the intended parameters move, resume is exact, bad input fails."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from hvla.data import EpisodeWriter, RecordingConfig, Source, load_quantile_stats, open_training_dataset
+from hvla.data.collection import collect, healthy_plan
+from hvla.keys import ACTION_IS_PAD_KEY
+from hvla.modules import (
+    NORMALIZED_CHUNK_KEY,
+    ActionHeadConfig,
+    CompactBackboneConfig,
+    HealthConditionedVLA,
+    HealthVLAConfig,
+)
+from hvla.objectives import add_bc_targets, chunk_bc_loss
+from hvla.rollouts import ExpertEpisodes
+from hvla.training import StepBatchSampler, TrainConfig, train
+
+IMAGE = 32
+TINY = HealthVLAConfig(
+    use_health=False,
+    backbone=CompactBackboneConfig(width=32, num_layers=1, num_heads=2, image_size=IMAGE, patch_size=8, num_action_queries=4),
+    head=ActionHeadConfig(width=32, num_blocks=1, num_heads=2),
+    health_hidden_dim=16,
+)
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "expert"
+    with EpisodeWriter(RecordingConfig(root=root, image_size=(IMAGE, IMAGE))) as writer:
+        plan = healthy_plan(1)[:2]  # two tasks, one healthy episode each
+        collect(plan, writer, ExpertEpisodes(image_size=IMAGE), Source.SCRIPTED)
+    return root
+
+
+def _base(dataset_root: Path, seed: int = 0) -> HealthConditionedVLA:
+    torch.manual_seed(seed)
+    policy = HealthConditionedVLA(TINY)
+    policy.set_normalization_stats(load_quantile_stats(dataset_root))
+    return policy
+
+
+def _weights(directory: Path) -> dict[str, torch.Tensor]:
+    manifest = json.loads((directory / "config.json").read_text())
+    return load_file(directory / manifest["weights_file"])
+
+
+CONFIG = dict(batch_size=8, lr=3e-3, warmup_steps=2, num_workers=0, log_every=2, checkpoint_every=4)
+
+
+def test_l1_chunk_loss_masks_padded_steps(dataset_root):
+    policy = _base(dataset_root).eval()
+    loss = chunk_bc_loss(policy)
+    dataset = open_training_dataset(dataset_root)
+    from hvla.data import batch_to_tensordict
+
+    batch = add_bc_targets(batch_to_tensordict(torch.utils.data.default_collate([dataset[i] for i in (0, len(dataset) - 1)])), policy)
+    assert batch[ACTION_IS_PAD_KEY][1].sum() == 7  # the last frame's chunk is all padding but its first step
+    prediction = policy(batch.clone())[NORMALIZED_CHUNK_KEY]
+    expected = (prediction - batch[NORMALIZED_CHUNK_KEY]).abs()[~batch[ACTION_IS_PAD_KEY]].mean()
+    torch.testing.assert_close(loss(batch)["loss_bc"], expected)
+
+
+def test_gripper_convention_round_trips(dataset_root):
+    policy = _base(dataset_root)
+    action = torch.tensor([[0.3, -0.2, 0.9, 0.0, 0.1, -0.4, -1.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+    normalized = policy.normalize_action(action)
+    assert normalized[:, 6].tolist() == [-1.0, 1.0]  # -1 open / +1 close, unnormalised end to end
+    restored = policy.stage("unnormalize_action")(normalized)
+    torch.testing.assert_close(restored[:, 6], action[:, 6])
+
+
+def test_training_lowers_the_loss(dataset_root, tmp_path):
+    policy = _base(dataset_root)
+    result = train(policy, open_training_dataset(dataset_root), TrainConfig(steps=30, **CONFIG), tmp_path)
+    history = torch.load(tmp_path / "checkpoints" / (tmp_path / "latest").read_text() / "trainer_state.pt", weights_only=False)["history"]
+    first, last = sum(loss for _, loss in history[:5]) / 5, sum(loss for _, loss in history[-5:]) / 5
+    assert last < 0.7 * first
+    assert (tmp_path / "loss_curve.png").stat().st_size > 1000
+    assert HealthConditionedVLA.from_pretrained(result.model_dir).config == policy.config
+
+
+def test_finetuning_changes_only_the_projector_and_queries(dataset_root, tmp_path):
+    base_dir = tmp_path / "base"
+    _base(dataset_root).save_pretrained(base_dir)
+    policy = HealthConditionedVLA.from_base(base_dir)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    train(policy, open_training_dataset(dataset_root), TrainConfig(steps=6, **CONFIG), tmp_path / "run", trainable=["health_projector", "action_queries"])
+    changed = {k for k, v in policy.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed, "nothing trained"
+    assert all("health_projector" in k or "action_queries" in k for k in changed), sorted(changed)
+    assert any("health_projector" in k for k in changed) and any("action_queries" in k for k in changed)
+
+
+def test_a_killed_run_resumes_to_the_same_result(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    train(_base(dataset_root), dataset, TrainConfig(steps=10, **CONFIG), tmp_path / "straight")
+    # "Kill" after step 8: keep only its checkpoint, as a crash before step 9 would.
+    train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path / "killed")
+    shutil.rmtree(tmp_path / "killed" / "model")
+    train(_base(dataset_root, seed=123), dataset, TrainConfig(steps=10, **CONFIG), tmp_path / "killed")
+    straight, resumed = _weights(tmp_path / "straight" / "model"), _weights(tmp_path / "killed" / "model")
+    for name, value in straight.items():
+        torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=name)
+
+
+def test_resume_with_other_settings_is_refused(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    train(_base(dataset_root), dataset, TrainConfig(steps=4, **CONFIG), tmp_path)
+    with pytest.raises(ValueError, match="lr"):
+        train(_base(dataset_root), dataset, TrainConfig(steps=8, **{**CONFIG, "lr": 1e-4}), tmp_path)
+
+
+def test_batches_depend_only_on_seed_and_index():
+    full = list(StepBatchSampler(50, 8, seed=3, start=0, stop=20))
+    tail = list(StepBatchSampler(50, 8, seed=3, start=13, stop=20))
+    assert tail == full[13:]
+    assert sorted(sum(full[:6], [])) == sorted(set(sum(full[:6], [])))  # one epoch holds no repeats
+
+
+def test_dataset_without_health_is_rejected(dataset_root, tmp_path):
+    info_path = tmp_path / "no_health" / "meta" / "info.json"
+    shutil.copytree(dataset_root, tmp_path / "no_health")
+    info = json.loads(info_path.read_text())
+    del info["features"]["observation.health"]
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="observation.health"):
+        open_training_dataset(tmp_path / "no_health")
+
+
+def test_base_checkpoint_of_another_config_is_rejected(dataset_root, tmp_path):
+    conditioned = HealthConditionedVLA(HealthVLAConfig(**{**TINY.__dict__, "use_health": True}))
+    conditioned.save_pretrained(tmp_path / "conditioned")
+    with pytest.raises(ValueError, match="already health-conditioned"):
+        HealthConditionedVLA.from_base(tmp_path / "conditioned")
+    _base(dataset_root).save_pretrained(tmp_path / "base")
+    manifest = json.loads((tmp_path / "base" / "config.json").read_text())
+    manifest["config"]["backbone"]["num_action_queries"] = 5  # the weights hold 4 queries
+    (tmp_path / "base" / "config.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="shape mismatch.*action_queries"):
+        HealthConditionedVLA.from_base(tmp_path / "base")
