@@ -108,7 +108,7 @@ class ScriptedExpert:
         fallback: tuple[float, list[Waypoint], GraspCandidate] | None = None
         for candidate in self._candidates():
             waypoints = self._waypoints_for(candidate)
-            residual, postures = self._solve_path(waypoints, ranges)
+            residual, postures = self._solve_path(waypoints, ranges, give_up=self.config.ik_tolerance)
             if residual < self.config.ik_tolerance and self._holds_against_gravity(postures, health):
                 self._waypoints, self.plan, self.plan_feasible = self._follow_joint_path(waypoints, postures), candidate, True
                 break
@@ -158,14 +158,21 @@ class ScriptedExpert:
             Waypoint(release + up * 0.08, grasp_rotation, GRIPPER_OPEN, 0.02, 20),
         ]
 
-    def _solve_path(self, waypoints: list[Waypoint], ranges: np.ndarray) -> tuple[float, list[np.ndarray]]:
-        """IK for each waypoint in turn (each seeded with the last); the worst pose residual and the postures."""
+    def _solve_path(
+        self, waypoints: list[Waypoint], ranges: np.ndarray, give_up: float
+    ) -> tuple[float, list[np.ndarray]]:
+        """IK for each waypoint in turn (each seeded with the last): the worst pose residual and the postures.
+
+        Stops at the first waypoint whose residual exceeds ``give_up``: that plan is out anyway.
+        """
         q = self.sim.data.qpos[:NUM_JOINTS].copy()
         postures, worst = [], 0.0
         for waypoint in waypoints:
             q, residual = self._inverse_kinematics(waypoint.position, waypoint.rotation, q, ranges)
             postures.append(q)
             worst = max(worst, residual)
+            if worst > give_up:
+                break
         return worst, postures
 
     def _inverse_kinematics(
@@ -184,8 +191,8 @@ class ScriptedExpert:
             error = np.concatenate(
                 [position - data.site_xpos[site], 0.3 * _rotation_error(rotation, data.site_xmat[site].reshape(3, 3))]
             )
-            residual = float(np.linalg.norm(error))
-            if residual < 1e-4:
+            previous, residual = residual, float(np.linalg.norm(error))
+            if residual < 1e-4 or residual > 0.98 * previous:  # converged, or stuck against the limits
                 break
             mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
             j = jac[:, :NUM_JOINTS] * np.r_[np.ones(3), 0.3 * np.ones(3)][:, None]
