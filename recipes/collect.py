@@ -9,10 +9,12 @@
 Plans (see hvla/data/collection.py): ``paper`` (every joint x weakness level, 2 episodes each,
 plus 50 healthy), ``grid`` (task x joint x level x N), ``random`` (random single- or multi-joint
 health), ``healthy`` (N per task). Re-running the same command resumes: episodes already in
-``<root>/collection_log.jsonl`` are skipped. Ctrl-C leaves a dataset that opens.
+``<root>/collection_log.jsonl`` are skipped. Ctrl-C or ``kill`` leaves a dataset that opens.
 """
 
 import argparse
+import signal
+import sys
 import time
 from pathlib import Path
 
@@ -48,6 +50,8 @@ def main() -> None:
     parser.add_argument("--images", action="store_true", help="store PNG images instead of video")
     parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args()
+    # A `kill` (SIGTERM) unwinds like Ctrl-C, so the writer still finalizes the dataset.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
     if args.policy is not None:
         factory, source = PolicyEpisodes(args.policy, args.image_size), Source.POLICY
