@@ -45,6 +45,17 @@ def sim_core(steps: int, cameras: tuple[str, ...], size: int, physics_steps_per_
     return rate
 
 
+def tracking(physics_steps_per_control: int) -> np.ndarray:
+    """End-effector displacement (m) after a fixed sequence of saturated commands."""
+    sim = ArmSim(SimConfig(cameras=(), physics_steps_per_control=physics_steps_per_control))
+    sim.reset(2, 0, np.ones(7))
+    start = sim.state()[:3].copy()
+    for action in ([0, 1, 0], [1, 0, 0], [0, 0, -1], [0, -1, 1]):
+        for _ in range(8):
+            sim.step(np.r_[action, 0, 0, 0, -1.0])
+    return sim.state()[:3] - start
+
+
 def make_env(cameras: tuple[str, ...], size: int, seed: int = 0) -> DegradedArmEnv:
     return DegradedArmEnv(task_id=0, cameras=cameras, image_size=size, seed=seed)
 
@@ -84,6 +95,11 @@ def main() -> None:
     print(f"|{'-' * 42}|{'-' * 14}|------|-------------|")
     for what, cameras, envs, rate in rows:
         print(f"| {what:40s} | {cameras:12s} | {envs:4d} | {rate:11.0f} |")
+    every, held = tracking(1), tracking(5)
+    print(
+        f"\neef displacement over 32 saturated steps: OSC every physics step {np.round(every, 4)} m, "
+        f"every 5 steps {np.round(held, 4)} m (largest difference {np.abs(every - held).max() * 1000:.1f} mm)"
+    )
 
 
 if __name__ == "__main__":
