@@ -1,0 +1,84 @@
+"""The evaluation protocol: task x joint x weakness grids, per-episode records, tables, heatmaps, videos.
+
+Pieces, in the order a run uses them (``recipes/evaluate.py`` puts them together):
+
+- :mod:`~hvla.evaluation.grid`: :class:`Condition` (which joints are weak, how much, from
+  which step) and suites of them; :func:`grid_episodes` fixes every episode's init state and seed;
+- :mod:`~hvla.evaluation.agents`: what is evaluated (:class:`ExpertAgent`, :class:`CheckpointAgent`);
+- :mod:`~hvla.evaluation.runner`: the worker side (:func:`run_job`: envs and policy built in
+  the worker, episodes played with :func:`hvla.rollouts.play`, optional mp4s);
+- :mod:`~hvla.evaluation.backends`: where jobs run (``inline``, ``process``, ``submitit``, ``ray``);
+- :mod:`~hvla.evaluation.records`: the append-only ``episodes.csv`` and ``run.json`` (resume);
+- :mod:`~hvla.evaluation.protocol`: :func:`evaluate` (resumable run) and :func:`write_report`;
+- :mod:`~hvla.evaluation.stats`, :mod:`~hvla.evaluation.tables`, :mod:`~hvla.evaluation.plots`.
+"""
+
+from hvla.evaluation.agents import Agent, CheckpointAgent, ExpertAgent, parse_checkpoint
+from hvla.evaluation.backends import BACKENDS, Backend, make_backend, run_jobs
+from hvla.evaluation.grid import (
+    BETWEEN_LEVELS,
+    SUITES,
+    Condition,
+    EvalEpisode,
+    between_conditions,
+    episode_seed,
+    grid_episodes,
+    multi_joint_conditions,
+    onset_conditions,
+    paper_conditions,
+)
+from hvla.evaluation.protocol import RunStats, evaluate, write_report
+from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, read_records
+from hvla.evaluation.runner import EpisodeRunner, EvalJob, run_job, write_rollout_video
+from hvla.evaluation.stats import Cell, cell_summary, wilson_interval
+from hvla.evaluation.tables import (
+    Table,
+    comparison_table,
+    conditions_table,
+    per_joint_table,
+    per_task_table,
+    to_latex,
+    to_markdown,
+)
+
+__all__ = [
+    "BACKENDS",
+    "BETWEEN_LEVELS",
+    "RECORDS_FILE",
+    "SUITES",
+    "Agent",
+    "Backend",
+    "Cell",
+    "CheckpointAgent",
+    "Condition",
+    "EpisodeRecord",
+    "EpisodeRunner",
+    "EvalEpisode",
+    "EvalJob",
+    "ExpertAgent",
+    "RecordsFile",
+    "RunStats",
+    "Table",
+    "between_conditions",
+    "cell_summary",
+    "comparison_table",
+    "conditions_table",
+    "episode_seed",
+    "evaluate",
+    "grid_episodes",
+    "make_backend",
+    "multi_joint_conditions",
+    "onset_conditions",
+    "paper_conditions",
+    "parse_checkpoint",
+    "per_joint_table",
+    "per_task_table",
+    "read_records",
+    "run_job",
+    "run_jobs",
+    "to_latex",
+    "to_markdown",
+    "wilson_interval",
+    "write_report",
+    "write_rollout_video",
+]

@@ -1,0 +1,93 @@
+"""What is evaluated: the scripted expert or a policy checkpoint, as picklable descriptions.
+
+An agent is built inside the worker that steps its env (the expert reads that env's
+simulation; a checkpoint is loaded once per worker), and acts one env step at a time:
+a checkpoint's 8-action chunks run open-loop through :class:`~hvla.modules.ChunkedPolicy`
+(the paper's execution), so an episode ends at its first successful step. (TorchRL's
+``MultiAction.from_vla(stack_rewards=False)`` also stops a chunk at its first done and reports
+that success, but its rollout keeps one observation per chunk: per-step execution keeps every
+frame for the videos and the exact step count.)
+"""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+
+from hvla.expert import ExpertConfig, ExpertPolicy
+from hvla.keys import CAMERAS
+from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig
+from hvla.modules.policy import CONFIG_FILE
+
+
+class Agent(Protocol):
+    """A policy under evaluation: its record name, what it observes, how a worker builds it."""
+
+    name: str
+    #: The cameras its policy reads (none: the env renders only for videos) and their size.
+    cameras: tuple[str, ...]
+    image_size: int
+
+    def describe(self) -> str:
+        """What the agent is (kept in the run manifest: a name must keep meaning one agent)."""
+
+    def build(self, env: EnvBase) -> TensorDictModuleBase:
+        """The per-step policy acting in ``env`` (an env with InitTracker), built in the worker."""
+
+
+@dataclass(frozen=True)
+class ExpertAgent:
+    """The scripted expert with privileged state: the ceiling, health-aware or health-blind."""
+
+    health_aware: bool = True
+    #: The expert reads the simulation: no cameras, except for videos (at this size).
+    cameras: tuple[str, ...] = field(init=False, compare=False, default=())
+    image_size: int = field(init=False, compare=False, default=128)
+
+    @property
+    def name(self) -> str:
+        return "expert-aware" if self.health_aware else "expert-blind"
+
+    def describe(self) -> str:
+        return f"scripted expert (health_aware={self.health_aware})"
+
+    def build(self, env: EnvBase) -> TensorDictModuleBase:
+        return ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
+
+
+@dataclass(frozen=True)
+class CheckpointAgent:
+    """A ``HealthConditionedVLA.save_pretrained`` directory; its config is read (and checked) at once."""
+
+    checkpoint: Path
+    name: str = ""
+    image_size: int = field(init=False, compare=False)
+    cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
+
+    def __post_init__(self) -> None:
+        checkpoint = Path(self.checkpoint).resolve()
+        manifest = checkpoint / CONFIG_FILE
+        if not manifest.is_file():
+            raise FileNotFoundError(f"checkpoint {self.checkpoint}: no {CONFIG_FILE} (not a save_pretrained directory)")
+        try:
+            config = HealthVLAConfig.from_dict(json.loads(manifest.read_text())["config"])
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise ValueError(f"checkpoint {self.checkpoint}: unreadable {CONFIG_FILE}: {err!r}") from err
+        object.__setattr__(self, "checkpoint", checkpoint)
+        object.__setattr__(self, "name", self.name or checkpoint.name)
+        object.__setattr__(self, "image_size", config.backbone.image_size)
+
+    def describe(self) -> str:
+        return f"checkpoint {self.checkpoint}"
+
+    def build(self, env: EnvBase) -> TensorDictModuleBase:
+        return ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
+
+
+def parse_checkpoint(argument: str) -> CheckpointAgent:
+    """``NAME=PATH`` or ``PATH`` (named after its directory), as given to ``--checkpoint``."""
+    name, sep, path = argument.partition("=")
+    return CheckpointAgent(Path(path), name) if sep else CheckpointAgent(Path(argument))

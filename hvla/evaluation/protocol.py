@@ -1,0 +1,197 @@
+"""Run the grid for several agents (resumable) and write the report (tables, heatmaps).
+
+:func:`evaluate` plays every episode not yet in ``<out>/episodes.csv``, in jobs of a few
+episodes on a backend, and appends each job's records as it finishes. :func:`write_report`
+turns the records into the paper's tables (markdown and LaTeX), a per-cell summary with
+Wilson intervals and the heatmaps.
+"""
+
+import time
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+from tqdm import tqdm
+
+from hvla.evaluation.agents import Agent
+from hvla.evaluation.backends import Backend, run_jobs
+from hvla.evaluation.grid import Condition, EvalEpisode
+from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
+from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest
+from hvla.evaluation.runner import EvalJob, run_job
+from hvla.evaluation.stats import cell_summary
+from hvla.evaluation.tables import (
+    Table,
+    comparison_table,
+    conditions_table,
+    per_joint_table,
+    per_task_table,
+    to_latex,
+    to_markdown,
+)
+
+
+@dataclass(frozen=True)
+class RunStats:
+    """What one agent's part of a run played, and how fast (wall time includes worker start-up)."""
+
+    agent: str
+    episodes: int
+    skipped: int
+    successes: int
+    env_steps: int
+    wall_s: float
+    #: Worker CPU seconds over the episodes: the run's cost on a machine with nothing else to do.
+    cpu_s: float
+
+    @property
+    def episodes_per_s(self) -> float:
+        return self.episodes / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def env_steps_per_s(self) -> float:
+        return self.env_steps / self.wall_s if self.wall_s > 0 else float("nan")
+
+    def idle_machine_s(self, episodes: int, workers: int) -> float:
+        """Wall seconds ``episodes`` such episodes would take on ``workers`` otherwise idle cores (from CPU time)."""
+        return self.cpu_s / self.episodes * episodes / workers if self.episodes else float("nan")
+
+
+def video_path(out: Path, model: str, episode: EvalEpisode) -> Path:
+    return out / "videos" / model / f"T{episode.task_id}_{episode.condition.name}_ep{episode.episode}.mp4"
+
+
+def make_jobs(
+    agent: Agent,
+    episodes: Sequence[EvalEpisode],
+    out: Path,
+    max_episode_steps: int,
+    episodes_per_job: int,
+    video_cells: Collection[tuple[int, str]] = (),
+) -> list[EvalJob]:
+    """Jobs of ``episodes_per_job`` consecutive episodes; episode 0 of each ``video_cells`` (task, condition) is filmed."""
+    if episodes_per_job < 1:
+        raise ValueError(f"episodes_per_job must be >= 1, got {episodes_per_job}")
+
+    def video(episode: EvalEpisode) -> str | None:
+        filmed = episode.episode == 0 and (episode.task_id, episode.condition.name) in video_cells
+        return str(video_path(out, agent.name, episode)) if filmed else None
+
+    return [
+        EvalJob(agent, tuple(part), tuple(video(e) for e in part), max_episode_steps)
+        for part in (episodes[i : i + episodes_per_job] for i in range(0, len(episodes), episodes_per_job))
+    ]
+
+
+def evaluate(
+    agents: Sequence[Agent],
+    episodes: Sequence[EvalEpisode],
+    out: Path,
+    backend: Backend,
+    max_episode_steps: int,
+    episodes_per_job: int = 8,
+    video_cells: Collection[tuple[int, str]] = (),
+    progress: bool = True,
+) -> list[RunStats]:
+    """Play every (agent, episode) not yet recorded under ``out``; one :class:`RunStats` per agent.
+
+    Raises ValueError if ``out`` holds records of another run (another episode limit, an agent
+    name that meant something else, or the same episode with another seed).
+    """
+    names = [agent.name for agent in agents]
+    if len(set(names)) != len(names):
+        raise ValueError(f"agent names must be unique, got {names}")
+    out.mkdir(parents=True, exist_ok=True)
+    records = RecordsFile(out / RECORDS_FILE)
+    recorded_seeds = records.done_keys()
+    missing = {}
+    for agent in agents:
+        missing[agent.name] = []
+        for episode in episodes:
+            seed = recorded_seeds.get((agent.name, *episode.key))
+            if seed is None:
+                missing[agent.name].append(episode)
+            elif seed != episode.seed:
+                raise ValueError(
+                    f"{records.path}: {agent.name} {episode.key} was recorded with seed {seed}, this run derives "
+                    f"{episode.seed} (another run seed): use another output directory"
+                )
+    check_manifest(out, {"max_episode_steps": max_episode_steps}, {a.name: a.describe() for a in agents})
+    stats = []
+    for agent in agents:
+        todo = missing[agent.name]
+        jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells)
+        bar = tqdm(total=len(todo), desc=agent.name, unit="episode", disable=not progress or not todo)
+        played = successes = steps = 0
+        cpu = 0.0
+        start = time.perf_counter()
+        for _, results in run_jobs(backend, run_job, jobs):
+            records.append(results)
+            played += len(results)
+            successes += sum(r.success for r in results)
+            steps += sum(r.steps for r in results)
+            cpu += sum(r.cpu_time_s for r in results)
+            bar.update(len(results))
+            rate = steps / (time.perf_counter() - start)
+            bar.set_postfix(success=f"{successes / played:.0%}", steps_per_s=f"{rate:.0f}")
+        bar.close()
+        wall = time.perf_counter() - start
+        stats.append(RunStats(agent.name, played, len(episodes) - len(todo), successes, steps, wall, cpu))
+    return stats
+
+
+def _write_table(table: Table, directory: Path, stem: str) -> list[Path]:
+    directory.mkdir(parents=True, exist_ok=True)
+    markdown, latex = directory / f"{stem}.md", directory / f"{stem}.tex"
+    markdown.write_text(to_markdown(table))
+    latex.write_text(to_latex(table))
+    return [markdown, latex]
+
+
+def write_report(
+    records: pd.DataFrame,
+    out: Path,
+    models: Sequence[str],
+    levels: Sequence[float],
+    joints: Sequence[int],
+) -> list[Path]:
+    """Tables (``models[0]`` is the baseline), ``cells.csv`` and heatmaps under ``out``; returns the files written."""
+    records = records[records["model"].isin(models)]
+    if records.empty:
+        raise ValueError(f"no records of {list(models)} to report on")
+    tables, plots = out / "tables", out / "plots"
+    written = []
+    for model in models:
+        written += _write_table(per_joint_table(records, model, levels, joints), tables, f"per_joint_{model}")
+    written += _write_table(per_task_table(records, models, levels, joints), tables, "per_task")
+    if len(models) > 1:
+        written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison")
+    conditions = condition_order(records)
+    paper = {Condition().name} | {Condition.single(j, w).name for j in joints for w in levels}
+    others = [c for c in conditions if c not in paper]
+    if others:
+        written += _write_table(conditions_table(records, models, others), tables, "conditions")
+
+    summary = pd.concat(
+        [cell_summary(records, ["model", "task", "condition"]), cell_summary(records, ["model", "condition"])]
+    ).astype({"task": "Int64"})  # empty task: pooled over tasks
+    summary.to_csv(out / "cells.csv", index=False)
+    written.append(out / "cells.csv")
+
+    matrices = {
+        model: (joint_weakness_matrix(records, model), task_condition_matrix(records, model, conditions))
+        for model in models
+    }
+    for model, (by_joint, by_task) in matrices.items():
+        title = f"{model}: success"
+        written.append(plot_heatmap(by_joint, title, plots / f"joint_weakness_{model}.png", xlabel="weakness w"))
+        written.append(plot_heatmap(by_task, title, plots / f"task_condition_{model}.png"))
+    baseline_joint, baseline_task = matrices[models[0]]
+    for model in models[1:]:
+        by_joint, by_task = matrices[model]
+        stem, title = plots / f"difference_{model}_minus_{models[0]}", f"{model} minus {models[0]}"
+        difference = by_joint - baseline_joint
+        written.append(plot_heatmap(difference, title, Path(f"{stem}_joint_weakness.png"), True, "weakness w"))
+        written.append(plot_heatmap(by_task - baseline_task, title, Path(f"{stem}_task_condition.png"), True))
+    return written

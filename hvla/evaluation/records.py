@@ -1,0 +1,159 @@
+"""Per-episode records: an append-only CSV that survives interruption, and the run manifest.
+
+``episodes.csv`` gets whole rows only: each finished job's rows go out in one write, flushed
+and fsynced, after the header. A run killed mid-write can leave at most a trailing line without
+its newline; readers ignore it and the next writer cuts it off before appending, so the file
+always parses and a re-run replays exactly the missing episodes. ``run.json`` keeps the
+settings that change outcomes (the episode limit) and what each model name means, and every
+record keeps its seed, so a resumed or extended run cannot silently mix incompatible episodes.
+"""
+
+import csv
+import io
+import json
+import os
+from dataclasses import astuple, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from hvla.evaluation.grid import EvalEpisode
+
+RECORDS_FILE = "episodes.csv"
+MANIFEST_FILE = "run.json"
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One played episode (a row of ``episodes.csv``; columns in field order)."""
+
+    model: str
+    task: int
+    condition: str
+    #: The degraded joint of a single-joint condition (empty when healthy or several).
+    joint: int | None
+    num_degraded: int
+    #: Largest weakness w of the condition (0 when healthy).
+    weakness: float
+    #: Env step at which the degradation strikes (empty: from the reset).
+    onset_step: int | None
+    #: Health in force after the onset, "h0 ... h6".
+    health: str
+    init_state: int
+    episode: int
+    seed: int
+    success: bool
+    steps: int
+    wall_time_s: float
+    #: CPU time of the worker process over the episode: wall time less what other processes took.
+    cpu_time_s: float
+
+    @classmethod
+    def of(
+        cls, model: str, episode: EvalEpisode, success: bool, steps: int, wall_time_s: float, cpu_time_s: float
+    ) -> "EpisodeRecord":
+        condition = episode.condition
+        return cls(
+            model=model,
+            task=episode.task_id,
+            condition=condition.name,
+            joint=condition.joint,
+            num_degraded=len(condition.degraded),
+            weakness=condition.weakness,
+            onset_step=condition.onset_step,
+            health=" ".join(f"{h:.6g}" for h in condition.health),
+            init_state=episode.init_state_id,
+            episode=episode.episode,
+            seed=episode.seed,
+            success=bool(success),
+            steps=int(steps),
+            wall_time_s=round(float(wall_time_s), 4),
+            cpu_time_s=round(float(cpu_time_s), 4),
+        )
+
+
+COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeRecord))
+#: Columns that identify an episode: a re-run skips records with the same key.
+KEY_COLUMNS: tuple[str, ...] = ("model", "task", "condition", "episode")
+_DTYPES = {"model": str, "condition": str, "health": str, "joint": "Int64", "onset_step": "Int64", "success": bool}
+
+
+def _complete_lines(path: Path) -> tuple[str, int]:
+    """The text of ``path`` up to its last newline, and how many bytes follow it (a torn row)."""
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    return data[:end].decode(), len(data) - end
+
+
+def read_records(path: str | os.PathLike) -> pd.DataFrame:
+    """The records at ``path`` as a DataFrame (empty, with the columns, if there is no file)."""
+    path = Path(path)
+    text = _complete_lines(path)[0] if path.is_file() else ""
+    if not text:  # no file, or killed before its header was complete
+        return pd.DataFrame({column: pd.Series(dtype=_DTYPES.get(column, "float")) for column in COLUMNS})
+    header = next(csv.reader(io.StringIO(text)))
+    if tuple(header) != COLUMNS:
+        raise ValueError(f"{path}: columns {header} are not the records columns {list(COLUMNS)}")
+    empty_is_missing = {"joint": [""], "onset_step": [""]}
+    return pd.read_csv(io.StringIO(text), dtype=_DTYPES, keep_default_na=False, na_values=empty_is_missing)
+
+
+class RecordsFile:
+    """Append-only ``episodes.csv``: :meth:`append` writes whole rows; :meth:`done_keys` for resuming."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        text, torn = _complete_lines(self.path) if self.path.is_file() else ("", 0)
+        if torn:
+            with open(self.path, "rb+") as handle:
+                handle.truncate(self.path.stat().st_size - torn)
+        if text:
+            read_records(self.path)  # checks the header
+        else:
+            self._write(",".join(COLUMNS) + "\n")
+
+    def done_keys(self) -> dict[tuple[str, int, str, int], int]:
+        """The seed of every recorded episode, by (model, task, condition, episode)."""
+        frame = read_records(self.path)
+        keys = frame[list(KEY_COLUMNS)].itertuples(index=False, name=None)
+        return dict(zip(keys, frame["seed"].astype(int), strict=True))
+
+    def append(self, records: list[EpisodeRecord]) -> None:
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerows(tuple("" if value is None else value for value in astuple(record)) for record in records)
+        self._write(buffer.getvalue())
+
+    def _write(self, text: str) -> None:
+        with open(self.path, "a") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+
+
+def check_manifest(directory: Path, settings: dict[str, Any], models: dict[str, str]) -> None:
+    """Create ``run.json``, or check that this run's settings and model names agree with it; add new models.
+
+    Raises ValueError naming each disagreement (another episode limit, a name that meant
+    another agent): such episodes belong in another output directory.
+    """
+    path = directory / MANIFEST_FILE
+    manifest = json.loads(path.read_text()) if path.is_file() else {"settings": settings, "models": {}}
+    problems = [
+        f"{key}: recorded {manifest['settings'].get(key)!r}, this run {value!r}"
+        for key, value in settings.items()
+        if manifest["settings"].get(key) != value
+    ]
+    problems += [
+        f"model {name!r}: recorded as {manifest['models'][name]}, this run {description}"
+        for name, description in models.items()
+        if manifest["models"].get(name, description) != description
+    ]
+    if problems:
+        raise ValueError(f"{path} does not match this run (use another output directory): " + "; ".join(problems))
+    manifest["models"].update(models)
+    temp = path.with_name(f".{path.name}.tmp")
+    temp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(temp, path)

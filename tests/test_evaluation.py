@@ -1,0 +1,262 @@
+"""The evaluation protocol on a tiny grid: records, resume, determinism, tables, plots, videos, backends."""
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import av
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from hvla.evaluation import (
+    RECORDS_FILE,
+    CheckpointAgent,
+    Condition,
+    EpisodeRunner,
+    ExpertAgent,
+    comparison_table,
+    episode_seed,
+    evaluate,
+    grid_episodes,
+    make_backend,
+    onset_conditions,
+    paper_conditions,
+    per_joint_table,
+    read_records,
+    to_latex,
+    to_markdown,
+    wilson_interval,
+    write_report,
+)
+from hvla.modules import ActionHeadConfig, CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
+
+TASKS = (0, 1)
+#: Healthy, and an elbow at w = 0.5, where the health-aware expert succeeds in some episodes and fails in others.
+CONDITIONS = (Condition(), Condition.single(3, 0.5))
+EPISODES = 2
+MAX_STEPS = 100
+RECORD_COLUMNS = ["model", "task", "condition", "episode", "seed", "success", "steps"]
+
+
+def tiny_checkpoint(directory: Path) -> Path:
+    torch.manual_seed(0)
+    config = HealthVLAConfig(
+        backbone=CompactBackboneConfig(width=32, num_layers=1, num_heads=2, image_size=32, patch_size=16, vocab_size=64),
+        head=ActionHeadConfig(width=32, num_blocks=1),
+        health_hidden_dim=16,
+    )
+    HealthConditionedVLA(config).save_pretrained(directory)
+    return directory
+
+
+def run(out: Path, agents, backend: str = "inline", workers: int = 1, seed: int = 0, per_job: int = 4, **kwargs):
+    episodes = grid_episodes(CONDITIONS, TASKS, EPISODES, run_seed=seed)
+    backend = make_backend(backend, workers, out / "submitit", **kwargs)
+    try:
+        return evaluate(agents, episodes, out, backend, MAX_STEPS, per_job, video_cells={(0, "healthy")}, progress=False)
+    finally:
+        backend.close()
+
+
+def outcomes(out: Path) -> pd.DataFrame:
+    records = read_records(out / RECORDS_FILE)[RECORD_COLUMNS]
+    return records.sort_values(["model", "task", "condition", "episode"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> tuple[Path, list]:
+    """The expert (baseline) and a tiny untrained VLA on 2 tasks x 2 conditions x 2 episodes, in-process."""
+    root = tmp_path_factory.mktemp("eval")
+    agents = [ExpertAgent(health_aware=True), CheckpointAgent(tiny_checkpoint(root / "tiny"), "tiny")]
+    out = root / "run"
+    stats = run(out, agents)
+    assert [(s.agent, s.episodes, s.skipped) for s in stats] == [("expert-aware", 8, 0), ("tiny", 8, 0)]
+    return out, agents
+
+
+# -- statistics and the grid ------------------------------------------------------------------
+def test_wilson_interval_matches_a_hand_computation():
+    # 8 of 10, z = 1.959964: centre (0.8 + z^2/20) / (1 + z^2/10), half-width z sqrt(0.016 + z^2/400) / (1 + z^2/10).
+    z = 1.959964
+    denominator = 1 + z * z / 10
+    centre, half = (0.8 + z * z / 20) / denominator, z * np.sqrt(0.016 + z * z / 400) / denominator
+    assert wilson_interval(8, 10) == pytest.approx((centre - half, centre + half), abs=1e-6)
+    assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, z * z / 10 / denominator), abs=1e-6)
+    low, high = wilson_interval(4, 4)
+    assert high == 1.0 and low == pytest.approx(4 / (4 + z * z), abs=1e-6)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(5, 4)
+
+
+def test_grid_fixes_init_states_and_seeds_per_cell():
+    conditions = paper_conditions()
+    assert len(conditions) == 29 and len(grid_episodes(conditions)) == 2900  # the paper's protocol
+    episodes = grid_episodes([Condition.single(1, 0.3)], tasks=[4], episodes_per_cell=52, run_seed=7)
+    assert [e.init_state_id for e in episodes[48:]] == [48, 49, 0, 1]
+    assert episodes[3].seed == episode_seed(7, 4, "J1-w0.3", 3)
+    assert len({e.seed for e in episodes}) == 52
+    subset = grid_episodes([Condition(), Condition.single(1, 0.3)], tasks=[2, 4], episodes_per_cell=52, run_seed=7)
+    assert [e for e in subset if e.task_id == 4 and e.condition.name == "J1-w0.3"] == episodes  # any subset, same episodes
+    assert episode_seed(8, 4, "J1-w0.3", 3) != episodes[3].seed
+
+
+def test_conditions_are_named_and_validated():
+    assert Condition.single(1, 0.3).health == (1.0, 0.7, 1.0, 1.0, 1.0, 1.0, 1.0)
+    assert Condition(((3, 0.5), (1, 0.5))).name == "J1-w0.5+J3-w0.5"
+    assert onset_conditions([2], [0.7], [40])[0].name == "J2-w0.7-at40"
+    with pytest.raises(ValueError, match="joint"):
+        Condition.single(7, 0.5)
+    with pytest.raises(ValueError, match="weakness"):
+        Condition.single(1, 0.0)
+    with pytest.raises(ValueError, match="at most once"):
+        Condition(((1, 0.3), (1, 0.5)))
+
+
+def test_bad_input_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        CheckpointAgent(tmp_path)
+    with pytest.raises(ValueError, match="unknown backend"):
+        make_backend("threads", 2, tmp_path)
+    with pytest.raises(ValueError, match="tasks"):
+        grid_episodes(CONDITIONS, tasks=[10])
+
+
+# -- a run: records, tables, plots, videos ----------------------------------------------------
+def test_records_hold_every_episode_and_the_expert_solves_healthy_cells(tiny_run):
+    out, _ = tiny_run
+    records = read_records(out / RECORDS_FILE)
+    assert len(records) == 16 and not records.duplicated(["model", "task", "condition", "episode"]).any()
+    expected = {e.key: e for e in grid_episodes(CONDITIONS, TASKS, EPISODES)}
+    for row in records.itertuples():
+        episode = expected[(row.task, row.condition, row.episode)]
+        assert (row.init_state, row.seed) == (episode.init_state_id, episode.seed)
+        assert 1 <= row.steps <= MAX_STEPS and row.wall_time_s > 0 and row.cpu_time_s > 0
+        if not row.success:  # a failure runs to the limit
+            assert row.steps == MAX_STEPS
+    expert = records[records["model"] == "expert-aware"]
+    assert expert.loc[expert["condition"] == "healthy", "success"].all()
+    assert expert["health"].tolist()[-1] == "1 1 1 0.5 1 1 1"
+
+
+def test_tables_say_what_the_records_hold(tiny_run):
+    out, _ = tiny_run
+    records = read_records(out / RECORDS_FILE)
+    written = write_report(records, out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])
+    for name in ["per_joint_expert-aware", "per_joint_tiny", "comparison", "per_task"]:
+        assert out / "tables" / f"{name}.md" in written and out / "tables" / f"{name}.tex" in written
+
+    def recomputed(model: str, condition: str) -> tuple[int, int]:
+        cell = records[(records["model"] == model) & (records["condition"] == condition)]
+        return int(cell["success"].sum()), len(cell)
+
+    table = per_joint_table(records, "expert-aware", [0.5], [3])
+    elbow = table.cell(["J3 (Elbow)"], "w=0.5")
+    assert (elbow.successes, elbow.episodes) == recomputed("expert-aware", "J3-w0.5")
+    healthy = table.cell(["Healthy"], "Avg.")
+    assert (healthy.successes, healthy.episodes) == recomputed("expert-aware", "healthy")
+    low, high = wilson_interval(*recomputed("expert-aware", "J3-w0.5"))
+    rate = 100 * elbow.successes / elbow.episodes
+    line = f"| J3 (Elbow) | {rate:.1f} [{100 * low:.1f}, {100 * high:.1f}] |"
+    assert line in (out / "tables" / "per_joint_expert-aware.md").read_text()
+
+    comparison = comparison_table(records, ["expert-aware", "tiny"], [0.5], [3])
+    tiny, expert = recomputed("tiny", "healthy"), recomputed("expert-aware", "healthy")
+    tiny_row = next(row for row in comparison.blocks[-1] if row.labels == ["Healthy", "tiny"])
+    assert tiny_row.bold[-1] == (tiny[0] / tiny[1] > expert[0] / expert[1])
+    assert r"\multirow{2}{*}{J3 (Elbow)}" in to_latex(comparison)
+    assert to_markdown(comparison).count("| J3 (Elbow) |") == 1  # the joint is printed once per block
+
+    per_task = (out / "tables" / "per_task.md").read_text()
+    for task in TASKS:  # task rows: the expert's healthy rate per task, recomputed
+        cell = records[(records["model"] == "expert-aware") & (records["task"] == task) & (records["condition"] == "healthy")]
+        assert f"| {task} | expert-aware | {100 * cell['success'].mean():.0f} |" in per_task
+
+    cells = pd.read_csv(out / "cells.csv")
+    pooled = cells[cells["task"].isna() & (cells["model"] == "tiny") & (cells["condition"] == "J3-w0.5")].iloc[0]
+    assert (pooled["successes"], pooled["episodes"]) == recomputed("tiny", "J3-w0.5")
+
+
+def test_report_draws_heatmaps_and_films_the_chosen_cells(tiny_run):
+    out, _ = tiny_run
+    written = write_report(read_records(out / RECORDS_FILE), out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])
+    plots = {path.name for path in written if path.suffix == ".png"}
+    assert plots == {
+        "joint_weakness_expert-aware.png", "joint_weakness_tiny.png",
+        "task_condition_expert-aware.png", "task_condition_tiny.png",
+        "difference_tiny_minus_expert-aware_joint_weakness.png", "difference_tiny_minus_expert-aware_task_condition.png",
+    }
+    for name in plots:
+        assert (out / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    records = read_records(out / RECORDS_FILE)
+    for model in ("expert-aware", "tiny"):
+        steps = records[(records["model"] == model) & (records["task"] == 0) & (records["condition"] == "healthy")]
+        with av.open(str(out / "videos" / model / "T0_healthy_ep0.mp4")) as video:
+            frames = list(video.decode(video=0))
+        image_size = 128 if model == "expert-aware" else 32
+        assert (frames[0].width, frames[0].height) == (2 * image_size, image_size)  # agentview | wrist
+        assert len(frames) == steps[steps["episode"] == 0]["steps"].item() + 1  # the reset frame, then each step
+    assert len(list((out / "videos").rglob("*.mp4"))) == 2
+
+
+# -- resume, interruption, reproducibility ------------------------------------------------------
+def test_rerun_skips_recorded_episodes_and_repairs_a_torn_row(tiny_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out)
+    before = outcomes(out)
+    assert [s.episodes for s in run(out, tiny_run[1])] == [0, 0]
+
+    path = out / RECORDS_FILE
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines[:-3]) + lines[-3][:17])  # interrupted: three rows lost, one half-written
+    assert len(read_records(path)) == len(lines) - 4  # the torn row is not read
+    stats = run(out, tiny_run[1])
+    assert [(s.episodes, s.skipped) for s in stats] == [(0, 8), (3, 5)]
+    pd.testing.assert_frame_equal(outcomes(out), before)  # replayed rows equal the lost ones
+    assert path.read_text().count("\n") == len(lines)
+
+
+def test_a_run_refuses_records_of_another_run(tiny_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out)
+    with pytest.raises(ValueError, match="seed"):
+        run(out, tiny_run[1], seed=1)
+    episodes = grid_episodes(CONDITIONS, TASKS, EPISODES)
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        evaluate(tiny_run[1], episodes, out, make_backend("inline", 1, out), MAX_STEPS + 1, progress=False)
+
+
+def test_same_seed_same_outcomes_on_worker_processes(tiny_run, tmp_path):
+    out = tmp_path / "run"
+    run(out, [tiny_run[1][0]], backend="process", workers=2, per_job=1)  # other order, other processes
+    expected = outcomes(tiny_run[0])
+    pd.testing.assert_frame_equal(outcomes(out), expected[expected["model"] == "expert-aware"].reset_index(drop=True))
+
+
+def test_submitit_local_backend_gives_the_same_records(tiny_run, tmp_path):
+    pytest.importorskip("submitit")
+    out = tmp_path / "run"
+    run(out, [tiny_run[1][0]], backend="submitit", workers=2, submitit_cluster="local")
+    expected = outcomes(tiny_run[0])
+    pd.testing.assert_frame_equal(outcomes(out), expected[expected["model"] == "expert-aware"].reset_index(drop=True))
+    assert list((out / "submitit").glob("*_log.out"))  # the jobs ran as submitit jobs
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (optional)")
+def test_ray_local_backend_gives_the_same_records(tiny_run, tmp_path):
+    out = tmp_path / "run"
+    run(out, [tiny_run[1][0]], backend="ray", workers=2)
+    expected = outcomes(tiny_run[0])
+    pd.testing.assert_frame_equal(outcomes(out), expected[expected["model"] == "expert-aware"].reset_index(drop=True))
+
+
+def test_failure_onset_strikes_at_its_step():
+    runner = EpisodeRunner(ExpertAgent(), max_episode_steps=30)
+    condition = Condition.single(1, 0.7, onset_step=12)
+    episode = grid_episodes([condition], tasks=[0], episodes_per_cell=1)[0]
+    rollout = runner.rollout(episode)
+    runner.close()
+    health = rollout["next", "observation", "health"][:, 1]
+    assert torch.allclose(health[:12], torch.ones(12)) and torch.allclose(health[12:], torch.full((18,), 0.3))
