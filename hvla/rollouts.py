@@ -3,18 +3,16 @@
 The runners are picklable recipes: calling one (inside a worker process) builds its env and agent
 once and returns a function ``start -> [T] rollout`` that plays the episode ``start`` describes
 (task, init state, health) until success or the episode limit. :func:`run_parallel` maps such a
-function over episode starts in worker processes; :func:`success_rates` summarises episodes.
+function over episode starts in worker processes (evaluation grids: ``hvla.evaluation``).
 """
 
 import multiprocessing
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
-import pandas as pd
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -98,52 +96,3 @@ def run_parallel(items: Sequence[Any], factory: Callable[[], Callable[[Any], Any
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """What an evaluation keeps of an episode."""
-
-    success: bool
-    steps: int
-
-
-@dataclass(frozen=True)
-class Outcomes:
-    """Wraps a runner factory so that workers send back only each episode's :class:`Outcome`."""
-
-    episodes: Callable[[], Callable[[EpisodeStart], TensorDictBase]]
-
-    def __call__(self) -> Callable[[EpisodeStart], Outcome]:
-        run = self.episodes()
-
-        def outcome(start: EpisodeStart) -> Outcome:
-            rollout = run(start)
-            return Outcome(bool(rollout["next", "success"].any()), int(rollout.shape[0]))
-
-        return outcome
-
-
-def success_rates(
-    models: Mapping[str, Callable[[], Callable[[EpisodeStart], TensorDictBase]]],
-    starts: Sequence[EpisodeStart],
-    workers: int = 1,
-) -> pd.DataFrame:
-    """One row per (model, episode): task, degraded joint (-1 healthy), weakness, success, steps."""
-    rows = []
-    for name, episodes in models.items():
-        for start, outcome in run_parallel(list(starts), Outcomes(episodes), workers):
-            weakness = 1.0 - np.asarray(start.health)
-            degraded = np.flatnonzero(weakness > 0)
-            rows.append(
-                {
-                    "model": name,
-                    "task_id": start.task_id,
-                    "init_state_id": start.init_state_id,
-                    "joint": int(degraded[0]) if degraded.size == 1 else (-1 if degraded.size == 0 else -2),
-                    "weakness": float(weakness.max()),
-                    "success": outcome.success,
-                    "steps": outcome.steps,
-                }
-            )
-    return pd.DataFrame(rows)

@@ -11,24 +11,25 @@ with the health-aware expert if ``outputs/data/finetune`` is missing (cached for
 every joint x paper weakness level x task plus healthy episodes, successful ones only,
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
 queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
-and (4) prints a success table of base vs health-conditioned on degraded configurations.
+and (4) evaluates base vs health-conditioned on held-out init states (healthy + ``--eval-joints`` x
+the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``).
 """
 
 import argparse
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import open_training_dataset
 from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy_plan
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
-from hvla.health import JOINT_NAMES, health_from_weakness
+from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
-from hvla.rollouts import ExpertEpisodes, PolicyEpisodes, success_rates
+from hvla.rollouts import ExpertEpisodes
 from hvla.training import TrainConfig, train
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
@@ -39,30 +40,12 @@ def finetune_plan(episodes_per_cell: int, healthy_per_task: int) -> list[Episode
     return grid_plan(episodes_per_cell) + healthy_plan(healthy_per_task, first_init_state=20)
 
 
-def evaluation_starts(joints: list[int], episodes_per_task: int) -> list[EpisodeSpec]:
-    """Held-out init states (from 30 on) for every task, healthy and each joint x paper level."""
-    healths = [np.ones(7)] + [health_from_weakness(j, w) for j in joints for w in PAPER_WEAKNESS_LEVELS]
-    return [
-        EpisodeSpec.make(task, 30 + k, health)
-        for health in healths
-        for task in range(10)
-        for k in range(episodes_per_task)
-    ]
-
-
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
     """The base must read what the dataset holds: a clear error instead of a shape failure mid-training."""
     size = model.config.backbone.image_size
     stored = dataset.meta.features["observation.images.agentview"]["shape"][0]
     if stored != size:
         raise ValueError(f"the base checkpoint reads {size}x{size} images, the dataset holds {stored}x{stored}")
-
-
-def print_table(records) -> None:
-    table = records.pivot_table(index=["joint", "weakness"], columns="model", values="success", aggfunc="mean") * 100
-    table.index = [("healthy" if j == -1 else f"{JOINT_NAMES[j]} w={w:.1f}") for j, w in table.index]
-    print("\nsuccess rate (%) over held-out init states, all tasks:")
-    print(table.round(1).to_markdown())
 
 
 def main() -> None:
@@ -76,7 +59,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
     parser.add_argument("--eval-joints", type=int, nargs="*", default=[1, 3, 5])
-    parser.add_argument("--eval-episodes-per-task", type=int, default=1)
+    parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
     args = parser.parse_args()
@@ -104,11 +87,17 @@ def main() -> None:
     result = train(policy, dataset, train_config, args.output, trainable=args.trainable, logger_type=args.logger)
     print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}), final loss {result.final_loss:.4f}")
 
-    starts = evaluation_starts(args.eval_joints, args.eval_episodes_per_task)
-    models = {"base": PolicyEpisodes(base), "health-conditioned": PolicyEpisodes(result.model_dir)}
-    records = success_rates(models, starts, args.workers)
-    records.to_csv(args.output / "evaluation.csv", index=False)
-    print_table(records)
+    # Held-out init states (the fine-tuning data starts from 0..24); a fresh evaluation for this model.
+    out = args.output / "evaluation"
+    shutil.rmtree(out, ignore_errors=True)
+    agents = [CheckpointAgent(base, "base"), CheckpointAgent(result.model_dir, "health-conditioned")]
+    conditions = paper_conditions(args.eval_joints, PAPER_WEAKNESS_LEVELS)
+    records = evaluate_grid(agents, conditions, out, episodes_per_cell=args.eval_episodes, workers=args.workers, first_init_state=30)
+    models = [agent.name for agent in agents]
+    write_report(records, out, models, PAPER_WEAKNESS_LEVELS, args.eval_joints)
+    print(f"\nsuccess (%), {args.eval_episodes} episode(s) per task and condition, held-out init states "
+          f"(tables, heatmaps: {out}):")
+    print(to_markdown(comparison_table(records, models, PAPER_WEAKNESS_LEVELS, args.eval_joints)))
 
 
 if __name__ == "__main__":

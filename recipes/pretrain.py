@@ -22,7 +22,8 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.data import load_quantile_stats, open_training_dataset
 from hvla.data.collection import ensure_dataset, healthy_plan
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
-from hvla.rollouts import ExpertEpisodes, PolicyEpisodes, success_rates
+from hvla.evaluation import CheckpointAgent, Condition, evaluate_grid
+from hvla.rollouts import ExpertEpisodes
 from hvla.training import TrainConfig, train
 
 #: The CPU default: the compact backbone with 16 action queries (64 in the paper's model).
@@ -61,10 +62,14 @@ def main() -> None:
         shutil.copytree(result.model_dir, args.export, dirs_exist_ok=True)
         print(f"exported to {args.export}")
     if args.eval_episodes_per_task > 0:
-        # Held-out init states: the demonstrations used 0..episodes_per_task-1.
-        starts = healthy_plan(args.eval_episodes_per_task, first_init_state=40)
-        records = success_rates({"base": PolicyEpisodes(result.model_dir)}, starts, args.workers)
-        per_task = records.groupby("task_id")["success"].mean().mul(100).round(1)
+        # Held-out init states: the demonstrations start from 0..episodes_per_task-1.
+        out = args.output / "evaluation"
+        shutil.rmtree(out, ignore_errors=True)
+        records = evaluate_grid(
+            [CheckpointAgent(result.model_dir, "base")], [Condition()], out,
+            episodes_per_cell=args.eval_episodes_per_task, workers=args.workers, first_init_state=40,
+        )
+        per_task = records.groupby("task")["success"].mean().mul(100).round(1)
         print("healthy success per task (%):", per_task.to_dict())
         print(f"healthy success over {len(records)} episodes: {100 * records['success'].mean():.1f}%")
 

@@ -18,7 +18,6 @@ for the default run from it.
 """
 
 import argparse
-import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -27,30 +26,24 @@ import pandas as pd
 import torch
 
 import hvla  # noqa: F401  (headless rendering)
-from hvla.data.collection import EpisodeSpec, grid_plan, healthy_plan
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
-from hvla.health import JOINT_NAMES
 from hvla.keys import CHUNK_SIZE
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.objectives.rl import RefineConfig, refine
-from hvla.rollouts import PolicyEpisodes, success_rates
+from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown
 
 BC_CHECKPOINT = Path("outputs/finetune/model")
 #: Evaluation uses init states from here on; refinement draws from 0..39.
 FIRST_EVAL_INIT_STATE = 40
 
 
-def evaluation_starts(joints: list[int], episodes_per_cell: int) -> list[EpisodeSpec]:
-    """Healthy plus every task x joint x paper level, on held-out init states."""
-    plan = healthy_plan(episodes_per_cell) + grid_plan(episodes_per_cell, PAPER_WEAKNESS_LEVELS, joints)
-    return [dataclasses.replace(spec, init_state_id=FIRST_EVAL_INIT_STATE + spec.init_state_id) for spec in plan]
-
-
-def print_table(records: pd.DataFrame) -> None:
-    table = records.pivot_table(index=["joint", "weakness"], columns="model", values="success", aggfunc="mean") * 100
-    table.index = [("healthy" if j == -1 else f"{JOINT_NAMES[j]} w={w:.1f}") for j, w in table.index]
-    print("\nsuccess rate (%) over held-out init states, all tasks:")
-    print(table.round(1).to_markdown())
+def evaluate_models(agents: list[CheckpointAgent], args: argparse.Namespace) -> pd.DataFrame:
+    """Healthy plus every task x joint x paper level, on held-out init states (resumes under <output>/evaluation)."""
+    conditions = paper_conditions(args.eval_joints, PAPER_WEAKNESS_LEVELS)
+    return evaluate_grid(
+        agents, conditions, args.output / "evaluation", episodes_per_cell=args.eval_episodes_per_cell,
+        workers=args.workers, first_init_state=FIRST_EVAL_INIT_STATE,
+    )
 
 
 def print_projection(history: list[dict[str, float]], run: RefineConfig, target: RefineConfig) -> None:
@@ -122,23 +115,18 @@ def main() -> None:
     }
     config = RefineConfig.tiny(**overrides) if args.config == "tiny" else RefineConfig(**overrides)
     args.output.mkdir(parents=True, exist_ok=True)
-    image_size = policy.config.backbone.image_size
-    starts = evaluation_starts(args.eval_joints, args.eval_episodes_per_cell) if args.eval_episodes_per_cell > 0 else []
-    before_path = args.output / "evaluation_before.csv"
-    if starts and not before_path.is_file():
-        success_rates({"bc": PolicyEpisodes(checkpoint, image_size)}, starts, args.workers).to_csv(before_path, index=False)
+    evaluating = args.eval_episodes_per_cell > 0
+    if evaluating:
+        evaluate_models([CheckpointAgent(checkpoint, "bc")], args)
 
     result = refine(policy, config, args.output, trainable=args.trainable, logger_type=args.logger)
     last = result.history[-1]
     print(f"refined {result.iterations} iterations; last training success rate {100 * last['success_rate']:.1f}%; model in {result.model_dir}")
 
-    if starts:
-        after = success_rates({"rl": PolicyEpisodes(result.model_dir, image_size)}, starts, args.workers)
-        records = pd.concat([pd.read_csv(before_path), after], ignore_index=True)
-        records["weakness"] = records["weakness"].round(3)  # 1 - h read back from CSV differs in the last digit
-        records.to_csv(args.output / "evaluation.csv", index=False)
-        print_table(records)
-        degraded = records[records["joint"] != -1].groupby("model")["success"]
+    if evaluating:
+        records = evaluate_models([CheckpointAgent(checkpoint, "bc"), CheckpointAgent(result.model_dir, "rl")], args)
+        print(to_markdown(comparison_table(records, ["bc", "rl"], PAPER_WEAKNESS_LEVELS, args.eval_joints)))
+        degraded = records[records["condition"] != "healthy"].groupby("model")["success"]
         rates, counts = degraded.mean() * 100, degraded.size()
         print(f"degraded grid: bc {rates['bc']:.1f}% -> rl {rates['rl']:.1f}% ({counts['rl']} episodes each)")
     # The meaningful run: the CPU defaults' scale with this run's other choices.

@@ -27,7 +27,7 @@ from hvla.evaluation.grid import (
     onset_conditions,
     paper_conditions,
 )
-from hvla.evaluation.protocol import RunStats, evaluate, write_report
+from hvla.evaluation.protocol import RunStats, evaluate, evaluate_grid, write_report
 from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, read_records
 from hvla.evaluation.runner import EpisodeRunner, EvalJob, run_job, write_rollout_video
 from hvla.evaluation.stats import Cell, cell_summary, wilson_interval
@@ -58,6 +58,7 @@ __all__ = [
     "ExpertAgent",
     "RecordsFile",
     "RunStats",
+    "evaluate_grid",
     "Table",
     "between_conditions",
     "cell_summary",

@@ -136,8 +136,13 @@ def grid_episodes(
     tasks: Iterable[int] = range(NUM_TASKS),
     episodes_per_cell: int = 10,
     run_seed: int = 0,
+    first_init_state: int = 0,
 ) -> list[EvalEpisode]:
-    """Every task x condition x episode, task-major; duplicate conditions are played once."""
+    """Every task x condition x episode, task-major; duplicate conditions are played once.
+
+    Episode k starts from init state ``first_init_state + k`` (mod 50): recipes that train on the
+    first init states evaluate on later, held-out ones.
+    """
     tasks = list(tasks)
     bad = [t for t in tasks if not 0 <= t < NUM_TASKS]
     if bad:
@@ -146,7 +151,9 @@ def grid_episodes(
         raise ValueError(f"episodes_per_cell must be >= 1, got {episodes_per_cell}")
     unique = list(dict.fromkeys(conditions))
     return [
-        EvalEpisode(task, condition, k, k % INIT_STATES_PER_TASK, episode_seed(run_seed, task, condition.name, k))
+        EvalEpisode(
+            task, condition, k, (first_init_state + k) % INIT_STATES_PER_TASK, episode_seed(run_seed, task, condition.name, k)
+        )
         for task in tasks
         for condition in unique
         for k in range(episodes_per_cell)

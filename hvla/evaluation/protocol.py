@@ -1,7 +1,8 @@
 """Run the grid for several agents (resumable) and write the report (tables, heatmaps).
 
 :func:`evaluate` plays every episode not yet in ``<out>/episodes.csv``, in jobs of a few
-episodes on a backend, and appends each job's records as it finishes. :func:`write_report`
+episodes on a backend, and appends each job's records as it finishes; :func:`evaluate_grid` is
+the one call recipes use (a grid on local worker processes, returning the records). :func:`write_report`
 turns the records into the paper's tables (markdown and LaTeX), a per-cell summary with
 Wilson intervals and the heatmaps.
 """
@@ -14,11 +15,12 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
+from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS
 from hvla.evaluation.agents import Agent
-from hvla.evaluation.backends import Backend, run_jobs
-from hvla.evaluation.grid import Condition, EvalEpisode
+from hvla.evaluation.backends import Backend, make_backend, run_jobs
+from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
 from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
-from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest
+from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest, read_records
 from hvla.evaluation.runner import EvalJob, run_job
 from hvla.evaluation.stats import cell_summary
 from hvla.evaluation.tables import (
@@ -195,3 +197,26 @@ def write_report(
         written.append(plot_heatmap(difference, title, Path(f"{stem}_joint_weakness.png"), True, "weakness w"))
         written.append(plot_heatmap(by_task - baseline_task, title, Path(f"{stem}_task_condition.png"), True))
     return written
+
+
+def evaluate_grid(
+    agents: Sequence[Agent],
+    conditions: Sequence[Condition],
+    out: Path,
+    tasks: Sequence[int] = range(NUM_TASKS),
+    episodes_per_cell: int = 10,
+    workers: int = 2,
+    first_init_state: int = 0,
+    seed: int = 0,
+    max_episode_steps: int = MAX_EPISODE_STEPS,
+) -> pd.DataFrame:
+    """Play (or resume) ``agents`` on ``conditions`` x ``tasks`` in worker processes; all records under ``out``."""
+    episodes = grid_episodes(conditions, tasks, episodes_per_cell, seed, first_init_state)
+    backend = make_backend("process", workers, out / "submitit")
+    finished = False
+    try:
+        evaluate(agents, episodes, Path(out), backend, max_episode_steps)
+        finished = True
+    finally:
+        backend.close(cancel=not finished)
+    return read_records(Path(out) / RECORDS_FILE)
