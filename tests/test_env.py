@@ -342,3 +342,18 @@ def test_no_warnings_in_a_normal_episode():
         warnings.simplefilter("error", RuntimeWarning)
         env.rollout(30)
     env.close()
+
+
+def test_render_every_repeats_frames_between_policy_looks():
+    env = DegradedArmEnv(task_id=2, image_size=32, cameras=("wrist",), render_every=4, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+    frames = [td["observation", "image", "wrist"]]
+    for _ in range(5):
+        td = env.step(td)["next"].set("action", td["action"])
+        frames.append(td["observation", "image", "wrist"])
+    env.close()
+    assert all(torch.equal(frames[0], frame) for frame in frames[1:4])  # steps 1-3 repeat the reset frame
+    assert not torch.equal(frames[3], frames[4])  # step 4 renders afresh (the arm has moved)
+    with pytest.raises(ValueError, match="render_every"):
+        DegradedArmEnv(render_every=0)

@@ -45,10 +45,18 @@ class DegradedArmEnv(EnvBase):
         health: np.ndarray | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         physics_steps_per_control: int = 5,
+        render_every: int = 1,
         seed: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
+        """``render_every = k`` renders the cameras at reset and every k-th step and repeats the last
+        frames in between: for a policy that looks only when it re-plans its k-step chunk
+        (rendering is most of a step's cost). Keep 1 to record data or videos."""
         super().__init__(device=device, batch_size=torch.Size([]))
+        if render_every < 1:
+            raise ValueError(f"render_every must be >= 1, got {render_every}")
+        self.render_every = int(render_every)
+        self._images: dict[str, torch.Tensor] = {}
         if task_id is not None and not 0 <= task_id < NUM_TASKS:
             raise ValueError(f"task_id must be in 0..{NUM_TASKS - 1} or None (random), got {task_id}")
         self.task_id = task_id
@@ -160,8 +168,10 @@ class DegradedArmEnv(EnvBase):
                 "init_state_id": torch.tensor(self._episode[1]),
             }
         )
-        for camera, image in self.sim.images().items():
-            out[image_key(camera)] = torch.from_numpy(image)
+        if self._elapsed % self.render_every == 0:
+            self._images = {camera: torch.from_numpy(image) for camera, image in self.sim.images().items()}
+        for camera, image in self._images.items():
+            out[image_key(camera)] = image
         return out
 
     def close(self, *, raise_if_closed: bool = True) -> None:

@@ -30,6 +30,8 @@ class Agent(Protocol):
     #: The cameras its policy reads (none: the env renders only for videos) and their size.
     cameras: tuple[str, ...]
     image_size: int
+    #: Steps between the policy's looks at the cameras (its chunk length): the env renders only then.
+    render_every: int
 
     def describe(self) -> str:
         """What the agent is (kept in the run manifest: a name must keep meaning one agent)."""
@@ -46,6 +48,7 @@ class ExpertAgent:
     #: The expert reads the simulation: no cameras, except for videos (at this size).
     cameras: tuple[str, ...] = field(init=False, compare=False, default=())
     image_size: int = field(init=False, compare=False, default=128)
+    render_every: int = field(init=False, compare=False, default=1)
 
     @property
     def name(self) -> str:
@@ -66,6 +69,7 @@ class CheckpointAgent:
     name: str = ""
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
+    render_every: int = field(init=False, compare=False)
 
     def __post_init__(self) -> None:
         checkpoint = Path(self.checkpoint).resolve()
@@ -79,6 +83,7 @@ class CheckpointAgent:
         object.__setattr__(self, "checkpoint", checkpoint)
         object.__setattr__(self, "name", self.name or checkpoint.name)
         object.__setattr__(self, "image_size", config.backbone.image_size)
+        object.__setattr__(self, "render_every", config.head.chunk_size)
 
     def describe(self) -> str:
         return f"checkpoint {self.checkpoint}"

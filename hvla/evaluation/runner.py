@@ -48,21 +48,27 @@ class EpisodeRunner:
     def __init__(self, agent: Agent, max_episode_steps: int) -> None:
         torch.set_num_threads(1)  # one core per worker: parallelism comes from workers
         self.agent, self.max_episode_steps = agent, max_episode_steps
-        self._bases: dict[tuple[str, ...], tuple[DegradedArmEnv, TensorDictModuleBase | None]] = {}
+        self._bases: dict[tuple, tuple[DegradedArmEnv, TensorDictModuleBase | None]] = {}
         self._views: dict[tuple, TransformedEnv] = {}
 
     def _env_and_policy(self, episode: EvalEpisode, video: bool) -> tuple[TransformedEnv, TensorDictModuleBase]:
         cameras = self.agent.cameras or (CAMERAS if video else ())
-        if cameras not in self._bases:
+        # A video needs every frame; otherwise render only when the policy looks.
+        render_every = 1 if video else self.agent.render_every
+        base_key = (cameras, render_every)
+        if base_key not in self._bases:
             base = DegradedArmEnv(
-                cameras=cameras, image_size=self.agent.image_size, max_episode_steps=self.max_episode_steps
+                cameras=cameras,
+                image_size=self.agent.image_size,
+                max_episode_steps=self.max_episode_steps,
+                render_every=render_every,
             )
             # Registered after MuJoCo's EGL set-up, so it runs before EGL's own exit hook.
             atexit.register(base.close, raise_if_closed=False)
-            self._bases[cameras] = (base, None)
-        base, policy = self._bases[cameras]
+            self._bases[base_key] = (base, None)
+        base, policy = self._bases[base_key]
         condition = episode.condition
-        view_key = (cameras, None if condition.onset_step is None else (condition.health, condition.onset_step))
+        view_key = (base_key, None if condition.onset_step is None else (condition.health, condition.onset_step))
         if view_key not in self._views:
             transforms = [InitTracker()]
             if condition.onset_step is not None:
@@ -71,7 +77,7 @@ class EpisodeRunner:
         env = self._views[view_key]
         if policy is None:
             policy = self.agent.build(env)
-            self._bases[cameras] = (base, policy)
+            self._bases[base_key] = (base, policy)
         return env, policy
 
     def rollout(self, episode: EvalEpisode, filmed: bool = False) -> TensorDictBase:
