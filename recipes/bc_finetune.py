@@ -58,7 +58,7 @@ def main() -> None:
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
-    parser.add_argument("--eval-joints", type=int, nargs="*", default=[1, 3, 5])
+    parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
     parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
