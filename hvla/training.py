@@ -16,7 +16,7 @@ import json
 import math
 import os
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -170,49 +170,70 @@ def train(
     return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
 
 
-def _save_checkpoint(output_dir, policy, optimizer, scheduler, config, step, history) -> None:
+def publish_checkpoint(output_dir: Path, name: str, write: Callable[[Path], None]) -> Path:
+    """Write a checkpoint with ``write(directory)`` into a staging directory, move it to
+    ``checkpoints/<name>``, then point ``latest`` at it by an atomic rename; older ones go."""
     checkpoints = output_dir / "checkpoints"
-    name = f"step-{step:07d}"
     staging = checkpoints / f".{name}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
-    policy.save_pretrained(staging)
-    state = {
-        "step": step,
-        "config": dataclasses.asdict(config),
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "rng": torch.get_rng_state(),
-        "history": history,
-    }
-    torch.save(state, staging / TRAINER_STATE)
+    staging.mkdir(parents=True)
+    write(staging)
     final = checkpoints / name
     shutil.rmtree(final, ignore_errors=True)
     os.replace(staging, final)
     pointer = output_dir / ".latest.tmp"
     pointer.write_text(name)
     os.replace(pointer, output_dir / "latest")
-    for old in checkpoints.glob("step-*"):
-        if old.name != name:
+    for old in checkpoints.iterdir():
+        if old.name != name and not old.name.startswith("."):
             shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def latest_checkpoint(output_dir: str | os.PathLike) -> Path | None:
+    """The checkpoint directory ``output_dir/latest`` names, or None before the first one."""
+    pointer = Path(output_dir) / "latest"
+    return Path(output_dir) / "checkpoints" / pointer.read_text().strip() if pointer.is_file() else None
+
+
+def check_same_settings(output_dir: Path, saved: dict, current: dict, free: Sequence[str]) -> None:
+    """Refuse to resume a run whose settings differ (except the ``free`` ones, e.g. its length)."""
+    differing = sorted(k for k in current if k not in free and saved.get(k) != current[k])
+    if differing:
+        changes = ", ".join(f"{k}: {saved.get(k)} vs {current[k]}" for k in differing)
+        raise ValueError(f"{output_dir} holds a run with other settings ({changes}); use another output directory or the same settings")
+
+
+def load_policy_weights(policy: HealthConditionedVLA, checkpoint: Path) -> None:
+    """Load a checkpoint directory's weights into ``policy`` (checked against its config)."""
+    manifest = json.loads((checkpoint / "config.json").read_text())
+    policy.load_checked_state_dict(load_file(checkpoint / manifest["weights_file"]), source=str(checkpoint))
+
+
+def _save_checkpoint(output_dir, policy, optimizer, scheduler, config, step, history) -> None:
+    def write(directory: Path) -> None:
+        policy.save_pretrained(directory)
+        state = {
+            "step": step,
+            "config": dataclasses.asdict(config),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "rng": torch.get_rng_state(),
+            "history": history,
+        }
+        torch.save(state, directory / TRAINER_STATE)
+
+    publish_checkpoint(output_dir, f"step-{step:07d}", write)
 
 
 def _resume(output_dir, policy, optimizer, scheduler, config, history) -> tuple[int, torch.Tensor | None]:
     """Load the latest checkpoint into the given objects; returns its step and RNG state."""
-    pointer = output_dir / "latest"
-    if not pointer.is_file():
+    checkpoint = latest_checkpoint(output_dir)
+    if checkpoint is None:
         return 0, None
-    checkpoint = output_dir / "checkpoints" / pointer.read_text().strip()
     state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
-    saved = dict(state["config"])
-    current = dataclasses.asdict(config)
-    differing = sorted(k for k in current if k not in ("steps", "num_workers") and saved.get(k) != current[k])
-    if differing:
-        raise ValueError(
-            f"{output_dir} holds a run with other settings ({', '.join(f'{k}: {saved.get(k)} vs {current[k]}' for k in differing)}); "
-            "use another output directory or the same settings"
-        )
-    manifest = json.loads((checkpoint / "config.json").read_text())
-    policy.load_checked_state_dict(load_file(checkpoint / manifest["weights_file"]), source=str(checkpoint))
+    check_same_settings(output_dir, state["config"], dataclasses.asdict(config), free=("steps", "num_workers"))
+    load_policy_weights(policy, checkpoint)
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     history.extend(state["history"])

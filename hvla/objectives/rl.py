@@ -28,10 +28,8 @@ Layout of ``output_dir``: ``checkpoints/iter-XXXXXX/`` (policy, ``rl_heads.safet
 """
 
 import dataclasses
-import json
 import math
 import os
-import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -69,6 +67,13 @@ from hvla.envs.sim import TARGET_BOWL  # noqa: E402
 from hvla.health import NUM_JOINTS  # noqa: E402
 from hvla.keys import ACTION_CHUNK_KEY, ACTION_DIM, CHUNK_SIZE, HEALTH_KEY, STATE_DIM, STATE_KEY  # noqa: E402
 from hvla.modules import NORMALIZED_CHUNK_KEY, PAPER_TRAINABLE_GROUPS, HealthConditionedVLA  # noqa: E402
+from hvla.training import (  # noqa: E402
+    TRAINER_STATE,
+    check_same_settings,
+    latest_checkpoint,
+    load_policy_weights,
+    publish_checkpoint,
+)
 
 LOC_KEY = ("rl", "loc")
 SCALE_KEY = ("rl", "scale")
@@ -83,7 +88,6 @@ PRIVILEGED_STATE_DIM = 7
 GROUP_KEY = ("rl", "episode_start")
 #: Training init states; the later ones (40..49) are left for evaluation.
 TRAIN_INIT_STATES: tuple[int, ...] = tuple(range(40))
-TRAINER_STATE = "trainer_state.pt"
 HEADS_FILE = "rl_heads.safetensors"
 
 
@@ -537,36 +541,19 @@ def _update(batch, advantage, loss_module, optimizer, parameters, config) -> dic
 
 # -- checkpoints and the learning curve -----------------------------------------------------
 def _save_checkpoint(output_dir: Path, policy, heads: RLHeads, optimizer, config: RefineConfig, iteration: int, history) -> None:
-    """Write ``checkpoints/iter-XXXXXX`` via a staging directory, then point ``latest`` at it atomically."""
-    checkpoints = output_dir / "checkpoints"
-    name = f"iter-{iteration:06d}"
-    staging = checkpoints / f".{name}.tmp"
-    shutil.rmtree(staging, ignore_errors=True)
-    policy.save_pretrained(staging)
-    save_file({k: v.detach().contiguous() for k, v in heads.state_dict().items()}, staging / HEADS_FILE)
-    state = {
-        "iteration": iteration,
-        "config": dataclasses.asdict(config),
-        "optimizer": optimizer.state_dict(),
-        "rng": torch.get_rng_state(),
-        "history": history,
-    }
-    torch.save(state, staging / TRAINER_STATE)
-    final = checkpoints / name
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(staging, final)
-    pointer = output_dir / ".latest.tmp"
-    pointer.write_text(name)
-    os.replace(pointer, output_dir / "latest")
-    for old in checkpoints.glob("iter-*"):
-        if old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
+    def write(directory: Path) -> None:
+        policy.save_pretrained(directory)
+        save_file({k: v.detach().contiguous() for k, v in heads.state_dict().items()}, directory / HEADS_FILE)
+        state = {
+            "iteration": iteration,
+            "config": dataclasses.asdict(config),
+            "optimizer": optimizer.state_dict(),
+            "rng": torch.get_rng_state(),
+            "history": history,
+        }
+        torch.save(state, directory / TRAINER_STATE)
 
-
-def latest_checkpoint(output_dir: str | os.PathLike) -> Path | None:
-    """The checkpoint directory ``output_dir/latest`` names, or None before the first one."""
-    pointer = Path(output_dir) / "latest"
-    return Path(output_dir) / "checkpoints" / pointer.read_text().strip() if pointer.is_file() else None
+    publish_checkpoint(output_dir, f"iter-{iteration:06d}", write)
 
 
 def _resume(output_dir: Path, policy, heads: RLHeads, optimizer, config: RefineConfig, history) -> int:
@@ -575,15 +562,10 @@ def _resume(output_dir: Path, policy, heads: RLHeads, optimizer, config: RefineC
     if checkpoint is None:
         return 0
     state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
-    saved, current = state["config"], dataclasses.asdict(config)
-    differing = sorted(k for k in current if k not in ("iterations", "num_envs", "checkpoint_every") and saved.get(k) != current[k])
-    if differing:
-        raise ValueError(
-            f"{output_dir} holds a run with other settings ({', '.join(f'{k}: {saved.get(k)} vs {current[k]}' for k in differing)}); "
-            "use another output directory or the same settings"
-        )
-    manifest = json.loads((checkpoint / "config.json").read_text())
-    policy.load_checked_state_dict(load_file(checkpoint / manifest["weights_file"]), source=str(checkpoint))
+    check_same_settings(
+        output_dir, state["config"], dataclasses.asdict(config), free=("iterations", "num_envs", "checkpoint_every")
+    )
+    load_policy_weights(policy, checkpoint)
     heads.load_state_dict(load_file(checkpoint / HEADS_FILE))
     optimizer.load_state_dict(state["optimizer"])
     torch.set_rng_state(state["rng"])
