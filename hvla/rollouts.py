@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import InitTracker, TransformedEnv
@@ -25,6 +24,8 @@ from hvla.modules import ChunkedPolicy, HealthConditionedVLA
 
 
 class EpisodeStart(Protocol):
+    """Where an episode starts: ``hvla.data.collection.EpisodeSpec`` and ``hvla.evaluation.EvalEpisode`` are ones."""
+
     task_id: int
     init_state_id: int
     health: tuple[float, ...]
