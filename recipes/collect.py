@@ -4,7 +4,7 @@
     python recipes/collect.py --plan grid --episodes-per-cell 20 --root outputs/data/grid
     python recipes/collect.py --plan random --episodes 2000 --max-joints 3
     python recipes/collect.py --plan healthy --episodes-per-task 50 --keep-only-successful
-    python recipes/collect.py --policy outputs/checkpoints/base --plan healthy   # source = policy
+    python recipes/collect.py --policy checkpoints/base --plan healthy   # source = policy
 
 Plans (see hvla/data/collection.py): ``paper`` (every joint x weakness level, 2 episodes each,
 plus 50 healthy), ``grid`` (task x joint x level x N), ``random`` (random single- or multi-joint
