@@ -4,11 +4,15 @@ Rows: raw ``mj_step`` of the same scene (the physics bound: 25 MuJoCo steps per 
 the simulation core (physics + operational-space control + observation), and the TorchRL env
 driven by ``env.rollout`` with random actions: state only, two 128x128 cameras, two 256x256
 cameras, one env and ``ParallelEnv`` workers. Single-env rows use one thread (one core).
+With the ``libero`` extra installed, the same TorchRL rollouts run on the LIBERO backend
+(same cameras and resolution, LIBERO's default and ``fast_render`` visuals) and the ratio
+ours / LIBERO is printed (``--no-libero`` skips them).
 
-    python benchmarks/env_throughput.py [--steps 400] [--workers 2]
+    python benchmarks/env_throughput.py [--steps 400] [--workers 2] [--libero-steps 40]
 """
 
 import argparse
+import importlib.util
 import time
 from functools import partial
 
@@ -18,7 +22,7 @@ import numpy as np
 import torch
 from torchrl.envs import ParallelEnv
 
-from hvla.envs import DegradedArmEnv
+from hvla.envs import DegradedArmEnv, EnvBackend
 from hvla.envs.sim import ArmSim, SimConfig
 
 
@@ -56,27 +60,46 @@ def tracking(physics_steps_per_control: int) -> np.ndarray:
     return sim.state()[:3] - start
 
 
-def make_env(cameras: tuple[str, ...], size: int, seed: int = 0) -> DegradedArmEnv:
-    return DegradedArmEnv(task_id=0, cameras=cameras, image_size=size, seed=seed)
+def make_env(cameras: tuple[str, ...], size: int, seed: int = 0, backend: EnvBackend = EnvBackend()) -> DegradedArmEnv:
+    return backend.make_env(task_id=0, cameras=cameras, image_size=size, seed=seed)
 
 
-def torchrl_rollout(steps: int, cameras: tuple[str, ...], size: int, workers: int = 1) -> float:
+def torchrl_rollout(
+    steps: int, cameras: tuple[str, ...], size: int, workers: int = 1, backend: EnvBackend = EnvBackend()
+) -> float:
     if workers == 1:
-        env = make_env(cameras, size)
+        env = make_env(cameras, size, backend=backend)
     else:
         env = ParallelEnv(workers, [partial(make_env, cameras, size, seed) for seed in range(workers)])
     env.rollout(5, break_when_any_done=False)  # warm up (workers start, renderer contexts)
+    first = env.reset()  # outside the timing: a LIBERO (hard) reset takes seconds
     start = time.perf_counter()
-    env.rollout(steps, break_when_any_done=False)
+    env.rollout(steps, break_when_any_done=False, tensordict=first, auto_reset=False)
     rate = steps * workers / (time.perf_counter() - start)
     env.close()
     return rate
+
+
+def compare_with_libero(steps: int) -> None:
+    """Both backends through the same TorchRL env.rollout, same cameras and resolution, one core."""
+    two = ("agentview", "wrist")
+    print(f"\nours vs LIBERO-Spatial task 0, TorchRL env.rollout, one env, {steps} steps per LIBERO row:")
+    print(f"| {'cameras':12s} | {'LIBERO visuals':14s} | ours steps/s | LIBERO steps/s | ours / LIBERO |")
+    print(f"|{'-' * 14}|{'-' * 16}|--------------|----------------|---------------|")
+    for cameras, label in (((), "state only"), (two, "2 x 128x128")):
+        ours = torchrl_rollout(max(steps, 200), cameras, 128)
+        for fast in ((False, True) if cameras else (False,)):
+            libero = torchrl_rollout(steps, cameras, 128, backend=EnvBackend("libero", fast_render=fast))
+            visuals = "-" if not cameras else ("fast_render" if fast else "default")
+            print(f"| {label:12s} | {visuals:14s} | {ours:12.0f} | {libero:14.1f} | {ours / libero:13.1f} |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--libero-steps", type=int, default=40, help="steps per LIBERO row (it is slow)")
+    parser.add_argument("--no-libero", action="store_true", help="skip the LIBERO comparison")
     args = parser.parse_args()
     torch.set_num_threads(1)
     two = ("agentview", "wrist")
@@ -95,6 +118,8 @@ def main() -> None:
     print(f"|{'-' * 42}|{'-' * 14}|------|-------------|")
     for what, cameras, envs, rate in rows:
         print(f"| {what:40s} | {cameras:12s} | {envs:4d} | {rate:11.0f} |")
+    if not args.no_libero and importlib.util.find_spec("libero") is not None:
+        compare_with_libero(args.libero_steps)
     every, held = tracking(1), tracking(5)
     print(
         f"\neef displacement over 32 saturated steps: OSC every physics step {np.round(every, 4)} m, "

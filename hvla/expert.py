@@ -24,8 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
 from hvla.envs.arm_env import DegradedArmEnv
-from hvla.envs.scene import BOWL, PANDA_TORQUE_LIMITS, PLATE_HEIGHT
-from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, ArmSim, quat_to_axis_angle, shrunk_joint_ranges
+from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, Simulation, quat_to_axis_angle
 from hvla.health import NUM_JOINTS
 from hvla.keys import ACTION_KEY
 
@@ -59,7 +58,8 @@ class ExpertConfig:
     #: Proportional gains from pose error to action units.
     position_gain: float = 3.0
     rotation_gain: float = 2.0
-    #: Candidate rim angles (around the bowl, 0 = +x), tilts of the hand and carry heights, in preference order.
+    #: Candidate rim angles (around the bowl, 0 = +x), tilts of the hand and carry heights (TCP above the
+    #: bowl's base), in preference order.
     rim_angles: tuple[float, ...] = tuple(np.deg2rad([-90, 90, -135, -45, 135, 45, 180, 0]))
     tilts: tuple[float, ...] = tuple(np.deg2rad([0, 25, -25, 45]))
     lifts: tuple[float, ...] = (0.12, 0.07, 0.18)
@@ -85,12 +85,12 @@ def _rotation_error(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
 
 
 class ScriptedExpert:
-    """Drives an :class:`~hvla.envs.sim.ArmSim` through one pick-and-place; call :meth:`reset` per episode."""
+    """Drives a simulation (our suite's or LIBERO's) through one pick-and-place; call :meth:`reset` per episode."""
 
-    def __init__(self, sim: ArmSim, config: ExpertConfig | None = None) -> None:
+    def __init__(self, sim: Simulation, config: ExpertConfig | None = None) -> None:
         self.sim = sim
         self.config = config or ExpertConfig()
-        self._scratch = mujoco.MjData(sim.model)
+        self._scratch: mujoco.MjData | None = None
         self._waypoints: list[Waypoint] = []
         self._index = 0
         self._steps_here = 0
@@ -102,8 +102,10 @@ class ScriptedExpert:
     def reset(self) -> None:
         """Plan the episode from the current (just reset) simulation state."""
         sim = self.sim
+        if self._scratch is None or self._scratch.model is not sim.model:  # LIBERO's hard reset rebuilds the model
+            self._scratch = mujoco.MjData(sim.model)
         health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
-        ranges = shrunk_joint_ranges(health)
+        ranges = sim.joint_ranges(health)
         self._waypoints, self.plan, self.plan_feasible = [], None, False
         fallback: tuple[float, list[Waypoint], GraspCandidate] | None = None
         for candidate in self._candidates():
@@ -126,26 +128,27 @@ class ScriptedExpert:
 
     def _waypoints_for(self, candidate: GraspCandidate) -> list[Waypoint]:
         data = self.sim.data
-        bowl = data.xpos[self.sim._target_body].copy()
-        plate = data.xpos[self.sim._plate_body].copy()
-        home = data.site_xmat[self.sim._tcp].reshape(3, 3).copy()
+        bowl = data.xpos[self.sim.target_body].copy()
+        plate = data.xpos[self.sim.plate_body].copy()
+        home = data.site_xmat[self.sim.tcp_site].reshape(3, 3).copy()
         radial = np.array([np.cos(candidate.rim_angle), np.sin(candidate.rim_angle), 0.0])
         # Turn the hand about the vertical so that the fingers close across the rim (radially),
         # by the smaller of the two turns that do it.
-        finger_axis = home[:, 1]
+        finger_axis = home[:, self.sim.finger_axis]
         yaw = np.arctan2(radial[1], radial[0]) - np.arctan2(finger_axis[1], finger_axis[0])
         yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
         grasp_rotation = _rotation_about(np.array([0, 0, 1.0]), yaw) @ home
         tangent = np.cross([0, 0, 1.0], radial)
         grasp_rotation = _rotation_about(tangent, candidate.tilt) @ grasp_rotation
 
-        grasp = bowl + radial * (BOWL.rim_radius - 0.004)
-        grasp[2] = bowl[2] + BOWL.height - 0.012
+        geometry = self.sim.grasp
+        grasp = bowl + radial * (geometry.bowl_rim_radius - 0.004)
+        grasp[2] = bowl[2] + geometry.bowl_height - 0.012
         offset = grasp - bowl
         release = plate + offset
-        release[2] = plate[2] + PLATE_HEIGHT + 0.02 + offset[2]
+        release[2] = plate[2] + geometry.plate_height + 0.02 + offset[2]
         up = np.array([0.0, 0.0, 1.0])
-        carry = max(candidate.lift, grasp[2] + 0.06)
+        carry = max(bowl[2] + candidate.lift, grasp[2] + 0.06)
         above_grasp = grasp + up * 0.08
         return [
             Waypoint(above_grasp, grasp_rotation, GRIPPER_OPEN, 0.01, 60),
@@ -179,7 +182,7 @@ class ScriptedExpert:
         self, position: np.ndarray, rotation: np.ndarray, q: np.ndarray, ranges: np.ndarray, iterations: int = 80
     ) -> tuple[np.ndarray, float]:
         """Damped least squares on the TCP pose, projected onto the joint ranges."""
-        model, data, site = self.sim.model, self._scratch, self.sim._tcp
+        model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
         data.qpos[:] = self.sim.data.qpos
         jac = np.zeros((6, model.nv))
         q = np.clip(q.copy(), ranges[:, 0], ranges[:, 1])
@@ -209,11 +212,10 @@ class ScriptedExpert:
         the largest pose error a single action can ask for (0.05 m, 0.5 rad). The command also
         saturates at the motor limit: g / h must stay below it.
         """
-        model, data, site = self.sim.model, self._scratch, self.sim._tcp
+        model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
         weak = health < 1.0
         if not weak.any():
             return True
-        gains = self.sim.controller.gains
         largest_error = np.r_[POSITION_SCALE * np.ones(3), ROTATION_SCALE * np.ones(3)]
         jac, mass = np.zeros((6, model.nv)), np.zeros((model.nv, model.nv))
         data.qvel[:] = 0
@@ -225,17 +227,17 @@ class ScriptedExpert:
             full_inertia(model, data, mass)
             j = jac[:, :NUM_JOINTS]
             task_inertia = np.linalg.inv(j @ np.linalg.solve(mass[:NUM_JOINTS, :NUM_JOINTS], j.T) + 1e-6 * np.eye(6))
-            corrective = gains.kp * np.abs(j.T @ task_inertia) @ largest_error
+            corrective = self.sim.osc_kp * np.abs(j.T @ task_inertia) @ largest_error
             sag = (1.0 - health) * gravity
             if np.any(sag[weak] > self.config.torque_margin * health[weak] * corrective[weak]):
                 return False
-            if np.any(gravity > health * np.asarray(PANDA_TORQUE_LIMITS)):
+            if np.any(gravity > health * self.sim.torque_limits):
                 return False
         return True
 
     def _follow_joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[Waypoint]:
         """Insert the Cartesian poses of joint-space interpolation between consecutive IK solutions."""
-        model, data, site = self.sim.model, self._scratch, self.sim._tcp
+        model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
         path: list[Waypoint] = []
         previous = self.sim.data.qpos[:NUM_JOINTS].copy()
         for waypoint, q in zip(waypoints, postures, strict=True):
@@ -257,7 +259,7 @@ class ScriptedExpert:
 
     def act(self) -> np.ndarray:
         """The next action, in [-1, 1]^7."""
-        data, site = self.sim.data, self.sim._tcp
+        data, site = self.sim.data, self.sim.tcp_site
         if self.done:
             waypoint = self._waypoints[-1]
         else:

@@ -17,7 +17,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import InitTracker, TransformedEnv
 
-from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv
+from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend
 from hvla.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
@@ -49,9 +49,10 @@ class ExpertEpisodes:
     health_aware: bool = True
     image_size: int = 128
     cameras: tuple[str, ...] = CAMERAS
+    backend: EnvBackend = EnvBackend()
 
     def __call__(self):
-        env = DegradedArmEnv(image_size=self.image_size, cameras=self.cameras)
+        env = self.backend.make_env(image_size=self.image_size, cameras=self.cameras)
         policy = ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
         return lambda start: play(env, policy, start)
 
@@ -62,10 +63,11 @@ class PolicyEpisodes:
 
     checkpoint: Path
     image_size: int = 128
+    backend: EnvBackend = EnvBackend()
 
     def __call__(self):
         torch.set_num_threads(1)
-        env = TransformedEnv(DegradedArmEnv(image_size=self.image_size), InitTracker())
+        env = TransformedEnv(self.backend.make_env(image_size=self.image_size), InitTracker())
         policy = ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
         return lambda start: play(env, policy, start)
 

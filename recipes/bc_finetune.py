@@ -61,9 +61,10 @@ def main() -> None:
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
     parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
 
     base = args.base or SHIPPED_BASE
     if not (base / "config.json").is_file():

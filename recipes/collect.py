@@ -5,6 +5,7 @@
     python recipes/collect.py --plan random --episodes 2000 --max-joints 3
     python recipes/collect.py --plan healthy --episodes-per-task 50 --keep-only-successful
     python recipes/collect.py --policy checkpoints/base --plan healthy   # source = policy
+    python recipes/collect.py --backend libero --plan healthy --root outputs/data/libero_healthy   # LIBERO-Spatial
 
 Plans (see hvla/data/collection.py): ``paper`` (every joint x weakness level, 2 episodes each,
 plus 50 healthy), ``grid`` (task x joint x level x N), ``random`` (random single- or multi-joint
@@ -21,6 +22,7 @@ from pathlib import Path
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import EpisodeWriter, RecordingConfig, Source
 from hvla.data.collection import collect, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.envs import EnvBackend
 from hvla.rollouts import ExpertEpisodes, PolicyEpisodes
 
 
@@ -49,14 +51,16 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--images", action="store_true", help="store PNG images instead of video")
     parser.add_argument("--workers", type=int, default=1)
+    EnvBackend.add_arguments(parser)
     args = parser.parse_args()
+    env_backend = EnvBackend.from_args(args)
     # A `kill` (SIGTERM) unwinds like Ctrl-C, so the writer still finalizes the dataset.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
     if args.policy is not None:
-        factory, source = PolicyEpisodes(args.policy, args.image_size), Source.POLICY
+        factory, source = PolicyEpisodes(args.policy, args.image_size, env_backend), Source.POLICY
     else:
-        factory, source = ExpertEpisodes(not args.health_blind, args.image_size), Source.SCRIPTED
+        factory, source = ExpertEpisodes(not args.health_blind, args.image_size, backend=env_backend), Source.SCRIPTED
     config = RecordingConfig(
         root=args.root,
         image_size=(args.image_size, args.image_size),

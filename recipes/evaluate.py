@@ -6,7 +6,8 @@
     python recipes/evaluate.py --expert aware --tasks 0 1 --joints 1 3 --episodes 2   # a subset
     python recipes/evaluate.py --expert aware --suites multi onset between           # extra suites
     python recipes/evaluate.py --expert aware --video-cells 0:healthy 0:J1-w0.5       # + mp4s
-    python recipes/evaluate.py --backend submitit --submitit-cluster slurm --workers 64 \\
+    python recipes/evaluate.py --backend libero --fast-render --expert aware --episodes 1   # on LIBERO-Spatial
+    python recipes/evaluate.py --executor submitit --submitit-cluster slurm --workers 64 \\
         --submitit-option slurm_partition=cpu --checkpoint ours=...                   # on Slurm
     python recipes/evaluate.py --report-only --out outputs/eval   # tables and plots again
 
@@ -17,7 +18,8 @@ from (--seed, task, condition, k). Suites: ``paper``; ``between`` (single joints
 until each --onset-steps step, then one joint at each --levels). Records go to
 ``<out>/episodes.csv``: re-running the same command plays only what is missing; adding a
 --checkpoint adds its episodes to the same tables. The first model (or --baseline) is the one
-the others are compared to (bold where better). Backends: see hvla/evaluation/backends.py.
+the others are compared to (bold where better). ``--backend`` picks the simulator (ours, or
+LIBERO with the ``libero`` extra); ``--executor`` where episodes run (hvla/evaluation/backends.py).
 """
 
 import argparse
@@ -26,7 +28,7 @@ import time
 from pathlib import Path
 
 import hvla  # noqa: F401  (headless rendering)
-from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, PAPER_WEAKNESS_LEVELS
+from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, PAPER_WEAKNESS_LEVELS, EnvBackend
 from hvla.evaluation import (
     BACKENDS,
     BETWEEN_LEVELS,
@@ -69,7 +71,8 @@ def parse_args() -> argparse.Namespace:
     add("--seed", type=int, default=0)
     add = parser.add_argument_group("running").add_argument
     add("--out", type=Path, default=Path("outputs/eval"))
-    add("--backend", choices=BACKENDS, default="process")
+    add("--executor", choices=BACKENDS, default="process", help="where episodes run")
+    EnvBackend.add_arguments(parser.add_argument_group("the simulator"))
     add("--workers", type=int, default=os.cpu_count(), help="jobs in parallel (default: one per core)")
     add("--episodes-per-job", type=int, default=8)
     add("--submitit-cluster", default=None, help="slurm or local (default: slurm if there, else local)")
@@ -116,15 +119,16 @@ def run(args: argparse.Namespace, agents: list, conditions: list) -> None:
     episodes = grid_episodes(conditions, args.tasks, args.episodes, args.seed)
     video_cells = parse_video_cells(args.video_cells, args.tasks, conditions)
     print(f"{len(episodes)} episodes per model ({len(args.tasks)} tasks x {len(set(conditions))} conditions x "
-          f"{args.episodes}), {len(agents)} model(s), {args.workers} {args.backend} worker(s); "
+          f"{args.episodes}), {len(agents)} model(s) on {args.backend}, {args.workers} {args.executor} worker(s); "
           f"load average before: {os.getloadavg()[0]:.1f}")
     options = parse_options(args.submitit_option)
-    backend = make_backend(args.backend, args.workers, args.out / "submitit", args.submitit_cluster, options,
+    backend = make_backend(args.executor, args.workers, args.out / "submitit", args.submitit_cluster, options,
                            args.ray_address)
     finished = False
     try:
         stats = evaluate(
-            agents, episodes, args.out, backend, args.max_episode_steps, args.episodes_per_job, video_cells
+            agents, episodes, args.out, backend, args.max_episode_steps, args.episodes_per_job, video_cells,
+            env_backend=EnvBackend.from_args(args),
         )
         finished = True
     except KeyboardInterrupt:

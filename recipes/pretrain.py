@@ -41,9 +41,10 @@ def main() -> None:
     parser.add_argument("--eval-episodes-per-task", type=int, default=5)
     parser.add_argument("--export", type=Path, default=None, help="copy the trained model here")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
 
     data = args.data or ensure_dataset(
         Path(f"outputs/data/healthy_{args.episodes_per_task}"), healthy_plan(args.episodes_per_task), ExpertEpisodes(), workers=args.workers

@@ -63,13 +63,13 @@ def sim():
 def test_home_pose_matches_panda_forward_kinematics(sim):
     sim.reset(0, 0, np.ones(7))
     expected = panda_forward_kinematics(np.asarray(PANDA_HOME_QPOS))
-    np.testing.assert_allclose(sim.data.site_xpos[sim._tcp], expected[:3, 3], atol=1e-9)
-    np.testing.assert_allclose(sim.data.site_xmat[sim._tcp].reshape(3, 3), expected[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(sim.data.site_xpos[sim.tcp_site], expected[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(sim.data.site_xmat[sim.tcp_site].reshape(3, 3), expected[:3, :3], atol=1e-9)
     # And at a random configuration: the MJCF chain is the DH chain everywhere.
     qpos = np.random.default_rng(0).uniform(*np.asarray(PANDA_JOINT_LIMITS).T)
     sim.data.qpos[:7] = qpos
     mujoco.mj_kinematics(sim.model, sim.data)
-    np.testing.assert_allclose(sim.data.site_xpos[sim._tcp], panda_forward_kinematics(qpos)[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(sim.data.site_xpos[sim.tcp_site], panda_forward_kinematics(qpos)[:3, 3], atol=1e-9)
 
 
 def test_osc_moves_the_end_effector_along_the_commanded_axis(sim):
@@ -139,7 +139,7 @@ def test_weak_shoulder_sags_under_gravity(sim):
 
 
 def _place_target_bowl(sim: ArmSim, offset: np.ndarray) -> None:
-    plate = sim.data.xpos[sim._plate_body].copy()
+    plate = sim.data.xpos[sim.plate_body].copy()
     address = sim.model.joint("bowl_a").qposadr[0]
     sim.data.qpos[address : address + 3] = plate + offset
     sim.data.qvel[:] = 0
@@ -163,7 +163,7 @@ def test_bowl_on_the_plate_is_success_and_beside_it_is_not(sim):
 
 def test_distractor_on_the_plate_is_not_success(sim):
     sim.reset(2, 0, np.ones(7))
-    plate = sim.data.xpos[sim._plate_body].copy()
+    plate = sim.data.xpos[sim.plate_body].copy()
     address = sim.model.joint("bowl_b").qposadr[0]
     sim.data.qpos[address : address + 3] = plate + [0, 0, PLATE_HEIGHT + 0.002]
     mujoco.mj_forward(sim.model, sim.data)

@@ -1,8 +1,15 @@
-"""Degraded MuJoCo arm environments (TorchRL and gymnasium) and health samplers."""
+"""Degraded arm environments (TorchRL and gymnasium; our MuJoCo suite or LIBERO) and health samplers."""
 
 import gymnasium
 
-from hvla.envs.arm_env import HEALTH_COMMAND_KEY, MAX_EPISODE_STEPS, DegradedArmEnv
+from hvla.envs.arm_env import (
+    ENV_BACKENDS,
+    HEALTH_COMMAND_KEY,
+    MAX_EPISODE_STEPS,
+    DegradedArmEnv,
+    EnvBackend,
+    make_simulation,
+)
 from hvla.envs.health_transforms import (
     PAPER_WEAKNESS_LEVELS,
     FailureOnset,
@@ -10,7 +17,7 @@ from hvla.envs.health_transforms import (
     HealthSampler,
     RandomHealth,
 )
-from hvla.envs.sim import ArmSim, SimConfig
+from hvla.envs.sim import ArmSim, SimConfig, Simulation
 from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS, TASKS
 
 GYM_ID = "hvla/DegradedArm-v0"
@@ -18,6 +25,7 @@ if GYM_ID not in gymnasium.registry:
     gymnasium.register(GYM_ID, entry_point="hvla.envs.gym_env:DegradedArmGymEnv")
 
 __all__ = [
+    "ENV_BACKENDS",
     "GYM_ID",
     "HEALTH_COMMAND_KEY",
     "INIT_STATES_PER_TASK",
@@ -27,9 +35,12 @@ __all__ = [
     "TASKS",
     "ArmSim",
     "DegradedArmEnv",
+    "EnvBackend",
     "FailureOnset",
     "FixedHealth",
     "HealthSampler",
     "RandomHealth",
     "SimConfig",
+    "Simulation",
+    "make_simulation",
 ]

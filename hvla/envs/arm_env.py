@@ -1,5 +1,9 @@
 """``DegradedArmEnv``: the degraded 7-DoF arm as a TorchRL ``EnvBase`` in the canonical VLA schema.
 
+Two simulation backends behind the same keys and health semantics: ``"mujoco"`` (our
+LIBERO-Spatial-like suite, :class:`~hvla.envs.sim.ArmSim`, the fast default) and ``"libero"``
+(the real LIBERO-Spatial, :class:`~hvla.envs.libero.LiberoSim`, an optional extra).
+
 Keys (batch_size ``[]``; batch several with ``ParallelEnv`` / ``SerialEnv``):
 
 - outputs: ``("observation", "image", <camera>)`` uint8 [3, H, W], ``("observation", "state")`` [8],
@@ -15,20 +19,67 @@ Keys (batch_size ``[]``; batch several with ``ParallelEnv`` / ``SerialEnv``):
   (see :mod:`hvla.envs.health_transforms`) can change it mid-episode.
 """
 
+import argparse
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from hvla.envs.sim import ArmSim, SimConfig
-from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS, TASKS
+from hvla.envs.sim import ArmSim, SimConfig, Simulation
 from hvla.health import NUM_JOINTS, validate_health
 from hvla.keys import ACTION_DIM, CAMERAS, INSTRUCTION_KEY, STATE_DIM, image_key
 
 #: LIBERO-Spatial's episode limit.
 MAX_EPISODE_STEPS = 220
 HEALTH_COMMAND_KEY = "health"
+ENV_BACKENDS = ("mujoco", "libero")
+
+
+def make_simulation(backend: str, image_size: int, cameras: tuple[str, ...], **options) -> Simulation:
+    """The simulation of ``backend``; ``options`` are fields of its config (:class:`SimConfig` or ``LiberoConfig``)."""
+    if backend == "mujoco":
+        return ArmSim(SimConfig(image_size=image_size, cameras=cameras, **options))
+    if backend == "libero":
+        from hvla.envs.libero import LiberoConfig, LiberoSim
+
+        return LiberoSim(LiberoConfig(image_size=image_size, cameras=cameras, **options))
+    raise ValueError(f"unknown env backend {backend!r}; available: {ENV_BACKENDS}")
+
+
+@dataclass(frozen=True)
+class EnvBackend:
+    """A simulation backend and its options as a small picklable value (what worker processes get).
+
+    ``EnvBackend("libero", fast_render=True).make_env(cameras=())`` builds a ``DegradedArmEnv``.
+    """
+
+    name: str = "mujoco"
+    #: LIBERO only: shadows, reflections, skybox and multisampling off (our suite renders so always).
+    fast_render: bool = False
+
+    def __post_init__(self) -> None:
+        if self.name not in ENV_BACKENDS:
+            raise ValueError(f"unknown env backend {self.name!r}; available: {ENV_BACKENDS}")
+        if self.fast_render and self.name != "libero":
+            raise ValueError("fast_render is a LIBERO option (our suite always renders without shadows)")
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        """``--backend`` and ``--fast-render``, for recipes; read back with :meth:`from_args`."""
+        parser.add_argument("--backend", choices=ENV_BACKENDS, default="mujoco", help="simulator: ours or LIBERO")
+        parser.add_argument("--fast-render", action="store_true", help="LIBERO: no shadows/reflections/skybox/MSAA")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "EnvBackend":
+        return cls(args.backend, args.fast_render)
+
+    def make_env(self, **env_kwargs: Any) -> "DegradedArmEnv":
+        options = {"fast_render": True} if self.fast_render else {}
+        return DegradedArmEnv(backend=self.name, **options, **env_kwargs)
 
 
 class DegradedArmEnv(EnvBase):
@@ -40,33 +91,36 @@ class DegradedArmEnv(EnvBase):
         self,
         task_id: int | None = None,
         *,
+        backend: str = "mujoco",
         image_size: int = 128,
         cameras: tuple[str, ...] = CAMERAS,
         health: np.ndarray | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
-        physics_steps_per_control: int = 5,
         render_every: int = 1,
         seed: int | None = None,
         device: torch.device | str = "cpu",
+        **backend_options,
     ) -> None:
         """``render_every = k`` renders the cameras at reset and every k-th step and repeats the last
         frames in between: for a policy that looks only when it re-plans its k-step chunk
-        (rendering is most of a step's cost). Keep 1 to record data or videos."""
+        (rendering is most of a step's cost). Keep 1 to record data or videos. ``backend_options``
+        go to the backend's config (e.g. ``physics_steps_per_control`` for ``"mujoco"``,
+        ``fast_render`` or ``hard_reset`` for ``"libero"``)."""
         super().__init__(device=device, batch_size=torch.Size([]))
         if render_every < 1:
             raise ValueError(f"render_every must be >= 1, got {render_every}")
         self.render_every = int(render_every)
         self._images: dict[str, torch.Tensor] = {}
-        if task_id is not None and not 0 <= task_id < NUM_TASKS:
-            raise ValueError(f"task_id must be in 0..{NUM_TASKS - 1} or None (random), got {task_id}")
+        self.backend = backend
+        self.sim = make_simulation(backend, image_size, tuple(cameras), **backend_options)
+        if task_id is not None and not 0 <= task_id < self.sim.num_tasks:
+            self.sim.close()
+            raise ValueError(f"task_id must be in 0..{self.sim.num_tasks - 1} or None (random), got {task_id}")
         self.task_id = task_id
         self.max_episode_steps = int(max_episode_steps)
         self.default_health = validate_health(np.ones(NUM_JOINTS) if health is None else health)
-        self.sim = ArmSim(
-            SimConfig(image_size=image_size, cameras=tuple(cameras), physics_steps_per_control=physics_steps_per_control)
-        )
         self._elapsed = 0
-        self._instruction = NonTensorData(TASKS[0].instruction)
+        self._instruction = NonTensorData(self.sim.instruction_of(0))
         self._episode = (0, 0)
         self._rng = np.random.default_rng(seed)
         self._make_specs(image_size, tuple(cameras))
@@ -81,7 +135,7 @@ class DegradedArmEnv(EnvBase):
                 state=Unbounded((STATE_DIM,), dtype=torch.float32),
                 health=Bounded(0.0, 1.0, (NUM_JOINTS,), dtype=torch.float32),
             ),
-            language_instruction=NonTensor(shape=(), example_data=TASKS[0].instruction),
+            language_instruction=NonTensor(shape=(), example_data=self.sim.instruction_of(0)),
             success=flag.clone(),
             **self._episode_specs(),
         )
@@ -92,12 +146,11 @@ class DegradedArmEnv(EnvBase):
         self.reward_spec = Bounded(0.0, 1.0, (1,), dtype=torch.float32)
         self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
 
-    @staticmethod
-    def _episode_specs() -> dict:
+    def _episode_specs(self) -> dict:
         return {
             HEALTH_COMMAND_KEY: Bounded(0.0, 1.0, (NUM_JOINTS,), dtype=torch.float32),
-            "task_id": Bounded(0, NUM_TASKS - 1, (), dtype=torch.int64),
-            "init_state_id": Bounded(0, INIT_STATES_PER_TASK - 1, (), dtype=torch.int64),
+            "task_id": Bounded(0, self.sim.num_tasks - 1, (), dtype=torch.int64),
+            "init_state_id": Bounded(0, self.sim.init_states_per_task - 1, (), dtype=torch.int64),
         }
 
     # -- EnvBase hooks ------------------------------------------------------------------------
@@ -107,10 +160,10 @@ class DegradedArmEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         task_id = self._option(tensordict, "task_id")
         if task_id is None:
-            task_id = self.task_id if self.task_id is not None else int(self._rng.integers(NUM_TASKS))
+            task_id = self.task_id if self.task_id is not None else int(self._rng.integers(self.sim.num_tasks))
         init_state_id = self._option(tensordict, "init_state_id")
         if init_state_id is None:
-            init_state_id = int(self._rng.integers(INIT_STATES_PER_TASK))
+            init_state_id = int(self._rng.integers(self.sim.init_states_per_task))
         health = self._health_command(tensordict)
         self.sim.reset(int(task_id), int(init_state_id), self.default_health if health is None else health)
         self._instruction = NonTensorData(self.sim.instruction)

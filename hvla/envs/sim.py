@@ -7,12 +7,14 @@ physics steps and holds them in between (zero-order hold).
 
 import warnings
 from dataclasses import dataclass
+from typing import Protocol
 
 import mujoco
 import numpy as np
 
 from hvla.envs.controller import OperationalSpaceController
 from hvla.envs.scene import (
+    BOWL,
     BOWLS,
     FINGER_OPEN,
     FIXTURES,
@@ -82,11 +84,88 @@ def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
-def shrunk_joint_ranges(health: np.ndarray) -> np.ndarray:
-    """Joint ranges [q0 + h (lo - q0), q0 + h (hi - q0)]: each shrinks towards the home angle q0."""
-    home = np.asarray(PANDA_HOME_QPOS)
-    limits = np.asarray(PANDA_JOINT_LIMITS)
-    return home[:, None] + health[:, None] * (limits - home[:, None])
+def shrink_ranges(limits: np.ndarray, home: np.ndarray, health: np.ndarray) -> np.ndarray:
+    """Joint ranges [q0 + h (lo - q0), q0 + h (hi - q0)]: each [lo, hi] shrinks towards its home angle q0."""
+    home = np.asarray(home)[:, None]
+    return home + np.asarray(health)[:, None] * (np.asarray(limits) - home)
+
+
+def checked_action(action: np.ndarray) -> np.ndarray:
+    """``action`` as a float64 (7,) array clipped to [-1, 1]; ValueError if its shape is wrong or it is not finite."""
+    action = np.asarray(action, dtype=np.float64)
+    if action.shape != (ACTION_DIM,):
+        raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+    if not np.all(np.isfinite(action)):
+        raise ValueError(f"action must be finite, got {action.tolist()}")
+    return np.clip(action, -1.0, 1.0)
+
+
+def physics_ok(data: mujoco.MjData) -> bool:
+    """False (with a RuntimeWarning) if MuJoCo warned of a blow-up or the state is not finite."""
+    counts = data.warning.number
+    bad = [name for name, index in _BLOW_UP_WARNINGS.items() if counts[index] > 0]
+    if bad or not np.all(np.isfinite(data.qpos)):
+        warnings.warn(f"physics blew up (warnings: {bad or 'NaN state'}); the episode is truncated", RuntimeWarning)
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class GraspGeometry:
+    """What the scripted expert needs to know of the objects: bowl rim radius and height, plate top (m)."""
+
+    bowl_rim_radius: float
+    bowl_height: float
+    plate_height: float
+
+    @classmethod
+    def measure(cls, model: mujoco.MjModel, data: mujoco.MjData, bowl_body: int, plate_body: int) -> "GraspGeometry":
+        """From the collision geoms' bounding boxes, relative to each body's origin (objects upright)."""
+
+        def extent(body: int) -> tuple[np.ndarray, np.ndarray]:
+            geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_contype[g]]
+            centres = [data.geom_xpos[g] + data.geom_xmat[g].reshape(3, 3) @ model.geom_aabb[g, :3] for g in geoms]
+            halves = [np.abs(data.geom_xmat[g].reshape(3, 3)) @ model.geom_aabb[g, 3:] for g in geoms]
+            low = np.min([c - h for c, h in zip(centres, halves, strict=True)], axis=0) - data.xpos[body]
+            high = np.max([c + h for c, h in zip(centres, halves, strict=True)], axis=0) - data.xpos[body]
+            return low, high
+
+        (bowl_low, bowl_high), (_, plate_high) = extent(bowl_body), extent(plate_body)
+        return cls(float(np.mean(bowl_high[:2] - bowl_low[:2]) / 2), float(bowl_high[2]), float(plate_high[2]))
+
+
+class Simulation(Protocol):
+    """What :class:`~hvla.envs.DegradedArmEnv` and the scripted expert need of a simulation backend.
+
+    :class:`ArmSim` (our suite) and :class:`hvla.envs.libero.LiberoSim` implement it; the arm's
+    seven joints are the first entries of ``qpos`` / ``qvel`` in both.
+    """
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    health: np.ndarray
+    num_tasks: int
+    init_states_per_task: int
+    tcp_site: int
+    #: The column of the TCP frame along which the fingers close.
+    finger_axis: int
+    target_body: int
+    plate_body: int
+    grasp: GraspGeometry
+    osc_kp: float
+    torque_limits: np.ndarray
+
+    @property
+    def instruction(self) -> str: ...
+    def instruction_of(self, task_id: int) -> str: ...
+    def joint_ranges(self, health: np.ndarray) -> np.ndarray: ...
+    def set_health(self, health: np.ndarray) -> None: ...
+    def reset(self, task_id: int, init_state_id: int, health: np.ndarray) -> None: ...
+    def step(self, action: np.ndarray) -> bool: ...
+    def success(self) -> bool: ...
+    def state(self) -> np.ndarray: ...
+    def images(self) -> dict[str, np.ndarray]: ...
+    def close(self) -> None: ...
 
 
 class ArmSim:
@@ -100,26 +179,36 @@ class ArmSim:
             self.model, "tcp", np.asarray(PANDA_HOME_QPOS), np.asarray(PANDA_TORQUE_LIMITS)
         )
         self._gear = self.model.actuator_gainprm[:NUM_JOINTS, 0].copy()
-        self._tcp = self.model.site("tcp").id
+        self.tcp_site = self.model.site("tcp").id
         self._mocap = [self.model.body(name).mocapid[0] for name in FIXTURES]
         self._bowl_qpos = [self.model.joint(name).qposadr[0] for name in BOWLS]
-        self._target_body = self.model.body(TARGET_BOWL).id
-        self._plate_body = self.model.body("plate").id
+        self.target_body = self.model.body(TARGET_BOWL).id
+        self.plate_body = self.model.body("plate").id
         self._finger_qpos = [self.model.joint(name).qposadr[0] for name in ("finger_left", "finger_right")]
         self._renderer = (
             mujoco.Renderer(self.model, config.image_size, config.image_size) if config.cameras else None
         )
         self.health = np.ones(NUM_JOINTS)
         self.task_id = 0
+        self.num_tasks = NUM_TASKS
+        self.init_states_per_task = load_init_states()["fixtures"].shape[1]
+        self.grasp = GraspGeometry(BOWL.rim_radius, BOWL.height, PLATE_HEIGHT)
+        self.osc_kp = self.controller.gains.kp
+        self.finger_axis = 1
+        self.torque_limits = np.asarray(PANDA_TORQUE_LIMITS)
         self._goal_pos = np.zeros(3)
         self._goal_mat = np.eye(3)
 
     # -- health -----------------------------------------------------------------------------
+    def joint_ranges(self, health: np.ndarray) -> np.ndarray:
+        """The joint ranges under ``health``: the Panda's, shrunk towards the home posture."""
+        return shrink_ranges(PANDA_JOINT_LIMITS, PANDA_HOME_QPOS, health)
+
     def set_health(self, health: np.ndarray) -> None:
         """Scale each motor's torque by h_j and shrink its range towards home (h_j = 0 locks it)."""
         health = validate_health(health)
         self.health = health
-        self.model.jnt_range[:NUM_JOINTS] = shrunk_joint_ranges(health)
+        self.model.jnt_range[:NUM_JOINTS] = self.joint_ranges(health)
         self.model.actuator_gainprm[:NUM_JOINTS, 0] = self._gear * health
 
     # -- episode ----------------------------------------------------------------------------
@@ -128,9 +217,8 @@ class ArmSim:
         if not 0 <= task_id < NUM_TASKS:
             raise ValueError(f"task_id must be in 0..{NUM_TASKS - 1}, got {task_id}")
         init_states = load_init_states()
-        count = init_states["fixtures"].shape[1]
-        if not 0 <= init_state_id < count:
-            raise ValueError(f"init_state_id must be in 0..{count - 1}, got {init_state_id}")
+        if not 0 <= init_state_id < self.init_states_per_task:
+            raise ValueError(f"init_state_id must be in 0..{self.init_states_per_task - 1}, got {init_state_id}")
         self.set_health(health)
         self.task_id = task_id
         mujoco.mj_resetData(self.model, self.data)
@@ -145,45 +233,36 @@ class ArmSim:
             data.qpos[address : address + 7] = qpos
         mujoco.mj_forward(self.model, data)
 
+    @staticmethod
+    def instruction_of(task_id: int) -> str:
+        return TASKS[task_id].instruction
+
     @property
     def instruction(self) -> str:
-        return TASKS[self.task_id].instruction
+        return self.instruction_of(self.task_id)
 
     def step(self, action: np.ndarray) -> bool:
         """Apply one 7-D action in [-1, 1]; return False if the physics blew up (NaN state or MuJoCo warning)."""
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action.tolist()}")
-        action = np.clip(action, -1.0, 1.0)
+        action = checked_action(action)
         data = self.data
         # LIBERO's OSC_POSE: the goal is the current pose moved by the scaled delta (world frame).
-        self._goal_pos = data.site_xpos[self._tcp] + POSITION_SCALE * action[:3]
-        self._goal_mat = axis_angle_to_matrix(ROTATION_SCALE * action[3:6]) @ data.site_xmat[self._tcp].reshape(3, 3)
+        self._goal_pos = data.site_xpos[self.tcp_site] + POSITION_SCALE * action[:3]
+        self._goal_mat = axis_angle_to_matrix(ROTATION_SCALE * action[3:6]) @ data.site_xmat[self.tcp_site].reshape(3, 3)
         opening = FINGER_OPEN * (1.0 - action[6]) / 2.0
         data.ctrl[NUM_JOINTS:] = (opening, -opening)
         hold = self.config.physics_steps_per_control
         for _ in range(self.config.physics_steps_per_action // hold):
             data.ctrl[:NUM_JOINTS] = self.controller.torques(data, self._goal_pos, self._goal_mat)
             mujoco.mj_step(self.model, data, nstep=hold)
-        return self._physics_ok()
-
-    def _physics_ok(self) -> bool:
-        counts = self.data.warning.number
-        bad = [name for name, index in _BLOW_UP_WARNINGS.items() if counts[index] > 0]
-        if bad or not np.all(np.isfinite(self.data.qpos)):
-            warnings.warn(f"physics blew up (warnings: {bad or 'NaN state'}); the episode is truncated", RuntimeWarning)
-            return False
-        return True
+        return physics_ok(data)
 
     # -- observations -----------------------------------------------------------------------
     def state(self) -> np.ndarray:
         """8-D proprioception, as LIBERO: eef position, eef axis-angle, finger qpos."""
         quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, self.data.site_xmat[self._tcp])
+        mujoco.mju_mat2Quat(quat, self.data.site_xmat[self.tcp_site])
         return np.concatenate(
-            [self.data.site_xpos[self._tcp], quat_to_axis_angle(quat), self.data.qpos[self._finger_qpos]]
+            [self.data.site_xpos[self.tcp_site], quat_to_axis_angle(quat), self.data.qpos[self._finger_qpos]]
         ).astype(np.float32)
 
     def render(self, camera: str) -> np.ndarray:
@@ -199,15 +278,15 @@ class ArmSim:
     def success(self) -> bool:
         """The target bowl is on the plate (LIBERO's On): in contact, above it, close to its centre in xy."""
         data = self.data
-        bowl_pos = data.xpos[self._target_body]
-        plate_pos = data.xpos[self._plate_body]
+        bowl_pos = data.xpos[self.target_body]
+        plate_pos = data.xpos[self.plate_body]
         if bowl_pos[2] < plate_pos[2] + PLATE_HEIGHT - 0.01:
             return False
         if np.linalg.norm(bowl_pos[:2] - plate_pos[:2]) > ON_PLATE_XY_TOLERANCE:
             return False
         bodies = self.model.geom_bodyid[data.contact.geom[: data.ncon]]
-        touching = ((bodies[:, 0] == self._target_body) & (bodies[:, 1] == self._plate_body)) | (
-            (bodies[:, 1] == self._target_body) & (bodies[:, 0] == self._plate_body)
+        touching = ((bodies[:, 0] == self.target_body) & (bodies[:, 1] == self.plate_body)) | (
+            (bodies[:, 1] == self.target_body) & (bodies[:, 0] == self.plate_body)
         )
         return bool(touching.any())
 

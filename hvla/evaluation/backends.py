@@ -82,7 +82,7 @@ class SubmititBackend(Backend):
         if importlib.util.find_spec("submitit") is None:
             raise ModuleNotFoundError("the submitit backend needs submitit: pip install submitit")
         if cluster == "debug":
-            raise ValueError("submitit's debug executor runs jobs only when asked for results: use --backend inline")
+            raise ValueError("submitit's debug executor runs jobs only when asked for results: use --executor inline")
         import submitit
 
         self.slots = workers

@@ -9,13 +9,13 @@ Wilson intervals and the heatmaps.
 
 import time
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import pandas as pd
 from tqdm import tqdm
 
-from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS
+from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, EnvBackend
 from hvla.evaluation.agents import Agent
 from hvla.evaluation.backends import Backend, make_backend, run_jobs
 from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
@@ -71,6 +71,7 @@ def make_jobs(
     max_episode_steps: int,
     episodes_per_job: int,
     video_cells: Collection[tuple[int, str]] = (),
+    env_backend: EnvBackend = EnvBackend(),
 ) -> list[EvalJob]:
     """Jobs of ``episodes_per_job`` consecutive episodes; episode 0 of each ``video_cells`` (task, condition) is filmed."""
     if episodes_per_job < 1:
@@ -81,7 +82,7 @@ def make_jobs(
         return str(video_path(out, agent.name, episode)) if filmed else None
 
     return [
-        EvalJob(agent, tuple(part), tuple(video(e) for e in part), max_episode_steps)
+        EvalJob(agent, tuple(part), tuple(video(e) for e in part), max_episode_steps, env_backend)
         for part in (episodes[i : i + episodes_per_job] for i in range(0, len(episodes), episodes_per_job))
     ]
 
@@ -95,11 +96,12 @@ def evaluate(
     episodes_per_job: int = 8,
     video_cells: Collection[tuple[int, str]] = (),
     progress: bool = True,
+    env_backend: EnvBackend = EnvBackend(),
 ) -> list[RunStats]:
-    """Play every (agent, episode) not yet recorded under ``out``; one :class:`RunStats` per agent.
+    """Play every (agent, episode) not yet recorded under ``out`` on ``env_backend``; one :class:`RunStats` per agent.
 
-    Raises ValueError if ``out`` holds records of another run (another episode limit, an agent
-    name that meant something else, or the same episode with another seed).
+    Raises ValueError if ``out`` holds records of another run (another episode limit or env backend,
+    an agent name that meant something else, or the same episode with another seed).
     """
     names = [agent.name for agent in agents]
     if len(set(names)) != len(names):
@@ -119,11 +121,12 @@ def evaluate(
                     f"{records.path}: {agent.name} {episode.key} was recorded with seed {seed}, this run derives "
                     f"{episode.seed} (another run seed): use another output directory"
                 )
-    check_manifest(out, {"max_episode_steps": max_episode_steps}, {a.name: a.describe() for a in agents})
+    settings = {"max_episode_steps": max_episode_steps, "env_backend": asdict(env_backend)}
+    check_manifest(out, settings, {a.name: a.describe() for a in agents})
     stats = []
     for agent in agents:
         todo = missing[agent.name]
-        jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells)
+        jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells, env_backend)
         bar = tqdm(total=len(todo), desc=agent.name, unit="episode", disable=not progress or not todo)
         played = successes = steps = 0
         cpu = 0.0
@@ -209,13 +212,14 @@ def evaluate_grid(
     first_init_state: int = 0,
     seed: int = 0,
     max_episode_steps: int = MAX_EPISODE_STEPS,
+    env_backend: EnvBackend = EnvBackend(),
 ) -> pd.DataFrame:
     """Play (or resume) ``agents`` on ``conditions`` x ``tasks`` in worker processes; all records under ``out``."""
     episodes = grid_episodes(conditions, tasks, episodes_per_cell, seed, first_init_state)
     backend = make_backend("process", workers, out / "submitit")
     finished = False
     try:
-        evaluate(agents, episodes, Path(out), backend, max_episode_steps)
+        evaluate(agents, episodes, Path(out), backend, max_episode_steps, env_backend=env_backend)
         finished = True
     finally:
         backend.close(cancel=not finished)

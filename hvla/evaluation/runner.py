@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from hvla.envs import DegradedArmEnv, FailureOnset
+from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset
 from hvla.evaluation.agents import Agent
 from hvla.evaluation.grid import EvalEpisode
 from hvla.evaluation.records import EpisodeRecord
@@ -35,6 +35,7 @@ class EvalJob:
     episodes: tuple[EvalEpisode, ...]
     video_paths: tuple[str | None, ...]
     max_episode_steps: int
+    env_backend: EnvBackend = EnvBackend()
 
 
 class EpisodeRunner:
@@ -45,9 +46,9 @@ class EpisodeRunner:
     live as long as the runner (dropping a TorchRL wrapper closes the env it wraps).
     """
 
-    def __init__(self, agent: Agent, max_episode_steps: int) -> None:
+    def __init__(self, agent: Agent, max_episode_steps: int, env_backend: EnvBackend = EnvBackend()) -> None:
         torch.set_num_threads(1)  # one core per worker: parallelism comes from workers
-        self.agent, self.max_episode_steps = agent, max_episode_steps
+        self.agent, self.max_episode_steps, self.env_backend = agent, max_episode_steps, env_backend
         self._bases: dict[tuple, tuple[DegradedArmEnv, TensorDictModuleBase | None]] = {}
         self._views: dict[tuple, TransformedEnv] = {}
 
@@ -57,7 +58,7 @@ class EpisodeRunner:
         render_every = 1 if video else self.agent.render_every
         base_key = (cameras, render_every)
         if base_key not in self._bases:
-            base = DegradedArmEnv(
+            base = self.env_backend.make_env(
                 cameras=cameras,
                 image_size=self.agent.image_size,
                 max_episode_steps=self.max_episode_steps,
@@ -121,10 +122,11 @@ _cached: EpisodeRunner | None = None
 
 
 def run_job(job: EvalJob) -> list[EpisodeRecord]:
-    """Play ``job``'s episodes in this process, reusing its runner when the agent and limit are the same."""
+    """Play ``job``'s episodes in this process, reusing its runner when the agent, limit and env are the same."""
     global _cached
-    if _cached is None or (_cached.agent, _cached.max_episode_steps) != (job.agent, job.max_episode_steps):
+    key = (job.agent, job.max_episode_steps, job.env_backend)
+    if _cached is None or (_cached.agent, _cached.max_episode_steps, _cached.env_backend) != key:
         if _cached is not None:
             _cached.close()
-        _cached = EpisodeRunner(job.agent, job.max_episode_steps)
+        _cached = EpisodeRunner(*key)
     return [_cached.run(episode, video) for episode, video in zip(job.episodes, job.video_paths, strict=True)]

@@ -1,0 +1,87 @@
+"""The LIBERO backend: our keys and health semantics on the real LIBERO-Spatial (needs the ``libero`` extra).
+
+Few and short: one LIBERO env per module (a hard reset costs seconds on 2 cores).
+"""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data.vla import validate_vla_tensordict
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+pytest.importorskip("libero", reason="the LIBERO backend needs the libero extra")
+
+from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset  # noqa: E402
+from hvla.expert import ExpertPolicy  # noqa: E402
+from hvla.health import health_from_weakness  # noqa: E402
+from hvla.keys import CAMERAS, image_key  # noqa: E402
+from hvla.rollouts import play  # noqa: E402
+from hvla.data.collection import EpisodeSpec  # noqa: E402
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = DegradedArmEnv(0, backend="libero", image_size=SIZE, max_episode_steps=30, seed=0)
+    yield env
+    env.close()
+
+
+def _reset(env: DegradedArmEnv, health: np.ndarray, init_state_id: int = 0) -> TensorDict:
+    return env.reset(
+        TensorDict(task_id=torch.tensor(0), init_state_id=torch.tensor(init_state_id), health=torch.tensor(health))
+    )
+
+
+def test_libero_speaks_our_schema(env):
+    check_env_specs(env)
+    td = env.rollout(2, tensordict=_reset(env, np.ones(7)), auto_reset=False)
+    validate_vla_tensordict(td)
+    td = td[0]
+    for camera in CAMERAS:
+        image = td[image_key(camera)]
+        assert image.shape == (3, SIZE, SIZE) and image.dtype == torch.uint8 and image.float().std() > 5
+    assert td["observation", "state"].shape == (8,) and td["observation", "health"].shape == (7,)
+    assert "black bowl" in td["language_instruction"]
+    # The 8-D state is LIBERO's: eef position (the table is ~0.9 m up), axis-angle, finger qpos.
+    assert 0.9 < td["observation", "state"][2] < 1.4
+
+
+def test_health_is_reapplied_after_every_hard_reset(env):
+    health = np.array([1.0, 0.5, 1.0, 0.0, 1.0, 1.0, 1.0])
+    _reset(env, health, init_state_id=0)
+    first_model = env.sim.model
+    _reset(env, health, init_state_id=1)
+    model, data = env.sim.model, env.sim.data
+    assert model is not first_model  # LIBERO rebuilt the model...
+    np.testing.assert_allclose(model.actuator_gainprm[:7, 0], health)  # ...and health is in force again
+    start = data.qpos[3]
+    np.testing.assert_allclose(model.jnt_range[3], [start, start], atol=0.02)  # locked at the start angle
+    lower, upper = model.jnt_range[1]
+    assert upper - lower == pytest.approx(0.5 * 2 * 1.7628, abs=1e-6)
+    push = TensorDict(action=torch.tensor([0.0, 0.0, -1.0, 0.0, 1.0, 0.0, -1.0]), health=torch.tensor(health))
+    elbow = []
+    for _ in range(10):
+        env.step(push)
+        elbow.append(env.sim.data.qpos[3])
+    assert np.abs(np.array(elbow) - start).max() < 1e-2
+    assert np.ptp(env.sim.data.qpos[[0, 2, 4]]) > 0 or np.abs(env.sim.data.qvel[:7]).max() > 0
+
+
+def test_failure_onset_on_libero(env):
+    onset = TransformedEnv(env, FailureOnset(health_from_weakness(1, 0.5), onset_step=2))
+    rollout = onset.rollout(5, tensordict=onset.reset(TensorDict(task_id=torch.tensor(0), init_state_id=torch.tensor(2))))
+    assert rollout["next", "observation", "health"][:, 1].tolist() == [1.0, 1.0, 0.5, 0.5, 0.5]
+    assert env.sim.model.actuator_gainprm[1, 0] == pytest.approx(0.5)
+
+
+def test_expert_completes_a_libero_task():
+    env = EnvBackend("libero", fast_render=True).make_env(cameras=())
+    try:
+        rollout = play(env, ExpertPolicy(env), EpisodeSpec(task_id=3, init_state_id=4, health=(1.0,) * 7))
+        assert bool(rollout["next", "success"].any()), f"no success in {rollout.shape[0]} steps"
+    finally:
+        env.close()
