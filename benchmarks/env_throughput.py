@@ -3,7 +3,8 @@
 Rows: raw ``mj_step`` of the same scene (the physics bound: 25 MuJoCo steps per 20 Hz env step),
 the simulation core (physics + operational-space control + observation), and the TorchRL env
 driven by ``env.rollout`` with random actions: state only, two 128x128 cameras, two 256x256
-cameras, one env and ``ParallelEnv`` workers. Single-env rows use one thread (one core).
+cameras, one env, ``ParallelEnv`` workers, and the in-process batched env (``num_envs=N``: N
+simulations stepped in one call on one core). Single-process rows use one thread (one core).
 With the ``libero`` extra installed, the same TorchRL rollouts run on the LIBERO backend
 (same cameras and resolution, LIBERO's default and ``fast_render`` visuals) and the ratio
 ours / LIBERO is printed (``--no-libero`` skips them).
@@ -60,14 +61,24 @@ def tracking(physics_steps_per_control: int) -> np.ndarray:
     return sim.state()[:3] - start
 
 
-def make_env(cameras: tuple[str, ...], size: int, seed: int = 0, backend: EnvBackend = EnvBackend()) -> DegradedArmEnv:
-    return backend.make_env(task_id=0, cameras=cameras, image_size=size, seed=seed)
+def make_env(
+    cameras: tuple[str, ...], size: int, seed: int = 0, backend: EnvBackend = EnvBackend(), num_envs: int | None = None
+) -> DegradedArmEnv:
+    return backend.make_env(task_id=0, cameras=cameras, image_size=size, seed=seed, num_envs=num_envs)
 
 
 def torchrl_rollout(
-    steps: int, cameras: tuple[str, ...], size: int, workers: int = 1, backend: EnvBackend = EnvBackend()
+    steps: int,
+    cameras: tuple[str, ...],
+    size: int,
+    workers: int = 1,
+    backend: EnvBackend = EnvBackend(),
+    num_envs: int | None = None,
 ) -> float:
-    if workers == 1:
+    """Env steps/s of ``env.rollout``: ``workers`` > 1 is a ParallelEnv, ``num_envs`` an in-process batched env."""
+    if num_envs is not None:
+        env, workers = make_env(cameras, size, backend=backend, num_envs=num_envs), num_envs
+    elif workers == 1:
         env = make_env(cameras, size, backend=backend)
     else:
         env = ParallelEnv(workers, [partial(make_env, cameras, size, seed) for seed in range(workers)])
@@ -98,6 +109,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--num-envs", type=int, nargs="*", default=[4, 8], help="in-process batched env sizes")
     parser.add_argument("--libero-steps", type=int, default=40, help="steps per LIBERO row (it is slow)")
     parser.add_argument("--no-libero", action="store_true", help="skip the LIBERO comparison")
     args = parser.parse_args()
@@ -114,6 +126,11 @@ def main() -> None:
         ("TorchRL ParallelEnv", "state only", args.workers, torchrl_rollout(args.steps, (), 128, args.workers)),
         ("TorchRL ParallelEnv", "2 x 128x128", args.workers, torchrl_rollout(args.steps, two, 128, args.workers)),
     ]
+    for n in args.num_envs:
+        rows += [
+            (f"TorchRL env.rollout, num_envs={n} (1 core)", "state only", n, torchrl_rollout(args.steps // n, (), 128, num_envs=n)),
+            (f"TorchRL env.rollout, num_envs={n} (1 core)", "2 x 128x128", n, torchrl_rollout(args.steps // n, two, 128, num_envs=n)),
+        ]
     print(f"| {'what':40s} | {'cameras':12s} | envs | env steps/s |")
     print(f"|{'-' * 42}|{'-' * 14}|------|-------------|")
     for what, cameras, envs, rate in rows:

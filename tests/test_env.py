@@ -13,7 +13,7 @@ from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from hvla.envs import GYM_ID, DegradedArmEnv, FailureOnset, FixedHealth, RandomHealth
+from hvla.envs import GYM_ID, TASKS, DegradedArmEnv, FailureOnset, FixedHealth, RandomHealth
 from hvla.envs.scene import (
     PANDA_DH,
     PANDA_FLANGE_D,
@@ -27,6 +27,7 @@ from hvla.envs.scene import (
 from hvla.envs.sim import ArmSim, SimConfig
 from hvla.envs.tasks import INIT_STATES_PATH, generate_init_states, load_init_states
 from hvla.health import health_from_weakness
+from hvla.keys import image_key
 
 
 def _rot_x(angle: float) -> np.ndarray:
@@ -250,6 +251,56 @@ def test_random_health_sampler_distribution():
     assert 0.4 < healthy.mean() < 0.6
     levels = 1 - samples[~healthy].min(1)
     assert levels.min() >= 0.2 and levels.max() <= 0.4
+
+
+def _episode_reset(task_ids, init_state_ids, healths, batch_size=()) -> TensorDict:
+    return TensorDict(
+        task_id=torch.tensor(task_ids),
+        init_state_id=torch.tensor(init_state_ids),
+        health=torch.tensor(np.asarray(healths), dtype=torch.float32),
+        batch_size=batch_size,
+    )
+
+
+def test_batched_env_matches_separate_envs():
+    healths = [health_from_weakness(1, 0.5), health_from_weakness(3, 0.9)]
+    batched = DegradedArmEnv(num_envs=2, cameras=("agentview",), image_size=32, render_every=2)
+    singles = [DegradedArmEnv(cameras=("agentview",), image_size=32, render_every=2) for _ in range(2)]
+    try:
+        out = batched.reset(_episode_reset([2, 5], [0, 3], healths, batch_size=[2]))
+        outs = [env.reset(_episode_reset(t, i, h)) for env, t, i, h in zip(singles, [2, 5], [0, 3], healths, strict=True)]
+        actions = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (5, 2, 7)).astype(np.float32))
+        for step in range(6):
+            for k in range(2):
+                for key in (("observation", "state"), ("observation", "health"), image_key("agentview"), "task_id"):
+                    assert torch.equal(out[k][key], outs[k][key]), (step, k, key)
+                assert out[k]["language_instruction"] == outs[k]["language_instruction"]
+            if step == 5:
+                break
+            out = batched.step(out.set("action", actions[step]))["next"]
+            outs = [env.step(o.set("action", actions[step, k]))["next"] for k, (env, o) in enumerate(zip(singles, outs))]
+    finally:
+        batched.close()
+        for env in singles:
+            env.close()
+
+
+def test_batched_env_specs_and_partial_reset():
+    env = DegradedArmEnv(num_envs=3, cameras=(), max_episode_steps=3, seed=0)
+    try:
+        check_env_specs(env)
+        rollout = env.rollout(7, break_when_any_done=False)
+        assert rollout.shape == (3, 7)
+        assert rollout["next", "truncated"][:, :, 0].tolist() == [[False, False, True] * 2 + [False]] * 3
+        env.rollout(2, tensordict=env.reset(), auto_reset=False)
+        partial = TensorDict(_reset=torch.tensor([[False], [True], [False]]), task_id=torch.tensor([7, 7, 7]), batch_size=[3])
+        out = env.reset(partial)
+        assert env.elapsed_steps.tolist() == [2, 0, 2] and int(out["task_id"][1]) == 7
+        assert out["language_instruction"][1] == TASKS[7].instruction
+        with pytest.raises(RuntimeError, match="env.sims"):
+            env.sim
+    finally:
+        env.close()
 
 
 def test_failure_onset_changes_health_mid_episode():

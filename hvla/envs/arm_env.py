@@ -4,7 +4,8 @@ Two simulation backends behind the same keys and health semantics: ``"mujoco"`` 
 LIBERO-Spatial-like suite, :class:`~hvla.envs.sim.ArmSim`, the fast default) and ``"libero"``
 (the real LIBERO-Spatial, :class:`~hvla.envs.libero.LiberoSim`, an optional extra).
 
-Keys (batch_size ``[]``; batch several with ``ParallelEnv`` / ``SerialEnv``):
+Keys (shown for batch_size ``[]``; ``num_envs=N`` puts a leading ``[N]`` on all of them, and
+``ParallelEnv`` / ``SerialEnv`` batch too):
 
 - outputs: ``("observation", "image", <camera>)`` uint8 [3, H, W], ``("observation", "state")`` [8],
   ``("observation", "health")`` [7] (the health in force), ``"language_instruction"``
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
@@ -83,7 +84,12 @@ class EnvBackend:
 
 
 class DegradedArmEnv(EnvBase):
-    """The arm on one of ten LIBERO-Spatial-like tasks, with per-joint health (see module docstring)."""
+    """The arm on one of ten LIBERO-Spatial-like tasks, with per-joint health (see module docstring).
+
+    ``num_envs=N`` makes a batched env (batch_size ``[N]``) that steps N simulations in one call,
+    in this process: TorchRL's per-call TensorDict work (about 1 ms, more than our physics) is
+    then shared by N env steps. Episodes end and reset independently (``"_reset"``).
+    """
 
     batch_locked = True
 
@@ -92,6 +98,7 @@ class DegradedArmEnv(EnvBase):
         task_id: int | None = None,
         *,
         backend: str = "mujoco",
+        num_envs: int | None = None,
         image_size: int = 128,
         cameras: tuple[str, ...] = CAMERAS,
         health: np.ndarray | None = None,
@@ -106,51 +113,71 @@ class DegradedArmEnv(EnvBase):
         (rendering is most of a step's cost). Keep 1 to record data or videos. ``backend_options``
         go to the backend's config (e.g. ``physics_steps_per_control`` for ``"mujoco"``,
         ``fast_render`` or ``hard_reset`` for ``"libero"``)."""
-        super().__init__(device=device, batch_size=torch.Size([]))
+        if num_envs is not None and num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1 (or None for an unbatched env), got {num_envs}")
         if render_every < 1:
             raise ValueError(f"render_every must be >= 1, got {render_every}")
+        super().__init__(device=device, batch_size=torch.Size([] if num_envs is None else [num_envs]))
         self.render_every = int(render_every)
-        self._images: dict[str, torch.Tensor] = {}
         self.backend = backend
-        self.sim = make_simulation(backend, image_size, tuple(cameras), **backend_options)
-        if task_id is not None and not 0 <= task_id < self.sim.num_tasks:
-            self.sim.close()
-            raise ValueError(f"task_id must be in 0..{self.sim.num_tasks - 1} or None (random), got {task_id}")
+        self.sims = [make_simulation(backend, image_size, tuple(cameras), **backend_options) for _ in range(num_envs or 1)]
+        first = self.sims[0]
+        if task_id is not None and not 0 <= task_id < first.num_tasks:
+            for sim in self.sims:
+                sim.close()
+            raise ValueError(f"task_id must be in 0..{first.num_tasks - 1} or None (random), got {task_id}")
         self.task_id = task_id
         self.max_episode_steps = int(max_episode_steps)
         self.default_health = validate_health(np.ones(NUM_JOINTS) if health is None else health)
-        self._elapsed = 0
-        self._instruction = NonTensorData(self.sim.instruction_of(0))
-        self._episode = (0, 0)
+        count = len(self.sims)
+        self._elapsed = np.zeros(count, dtype=np.int64)
+        self._episodes = np.zeros((count, 2), dtype=np.int64)  # task_id, init_state_id
+        self._instructions = [first.instruction_of(0)] * count
+        self._images: list[dict[str, torch.Tensor]] = [{} for _ in range(count)]
         self._rng = np.random.default_rng(seed)
         self._make_specs(image_size, tuple(cameras))
 
+    @property
+    def sim(self) -> Simulation:
+        """The simulation of an unbatched env; a batched one has ``sims``."""
+        if self.batch_size:
+            raise RuntimeError("a batched DegradedArmEnv (num_envs=N) has one simulation per env: use env.sims")
+        return self.sims[0]
+
     def _make_specs(self, image_size: int, cameras: tuple[str, ...]) -> None:
-        flag = Categorical(2, shape=(1,), dtype=torch.bool)
+        batch = tuple(self.batch_size)
+        flag = Categorical(2, shape=(*batch, 1), dtype=torch.bool)
         self.observation_spec = Composite(
             observation=Composite(
                 image=Composite(
-                    {camera: Bounded(0, 255, (3, image_size, image_size), dtype=torch.uint8) for camera in cameras}
+                    {
+                        camera: Bounded(0, 255, (*batch, 3, image_size, image_size), dtype=torch.uint8)
+                        for camera in cameras
+                    },
+                    shape=batch,
                 ),
-                state=Unbounded((STATE_DIM,), dtype=torch.float32),
-                health=Bounded(0.0, 1.0, (NUM_JOINTS,), dtype=torch.float32),
+                state=Unbounded((*batch, STATE_DIM), dtype=torch.float32),
+                health=Bounded(0.0, 1.0, (*batch, NUM_JOINTS), dtype=torch.float32),
+                shape=batch,
             ),
-            language_instruction=NonTensor(shape=(), example_data=self.sim.instruction_of(0)),
+            language_instruction=NonTensor(shape=batch, example_data=self.sims[0].instruction_of(0)),
             success=flag.clone(),
             **self._episode_specs(),
+            shape=batch,
         )
         if not cameras:
             del self.observation_spec["observation", "image"]
-        self.state_spec = Composite(self._episode_specs())
-        self.action_spec = Bounded(-1.0, 1.0, (ACTION_DIM,), dtype=torch.float32)
-        self.reward_spec = Bounded(0.0, 1.0, (1,), dtype=torch.float32)
-        self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
+        self.state_spec = Composite(self._episode_specs(), shape=batch)
+        self.action_spec = Bounded(-1.0, 1.0, (*batch, ACTION_DIM), dtype=torch.float32)
+        self.reward_spec = Bounded(0.0, 1.0, (*batch, 1), dtype=torch.float32)
+        self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=batch)
 
     def _episode_specs(self) -> dict:
+        batch, sim = tuple(self.batch_size), self.sims[0]
         return {
-            HEALTH_COMMAND_KEY: Bounded(0.0, 1.0, (NUM_JOINTS,), dtype=torch.float32),
-            "task_id": Bounded(0, self.sim.num_tasks - 1, (), dtype=torch.int64),
-            "init_state_id": Bounded(0, self.sim.init_states_per_task - 1, (), dtype=torch.int64),
+            HEALTH_COMMAND_KEY: Bounded(0.0, 1.0, (*batch, NUM_JOINTS), dtype=torch.float32),
+            "task_id": Bounded(0, sim.num_tasks - 1, batch, dtype=torch.int64),
+            "init_state_id": Bounded(0, sim.init_states_per_task - 1, batch, dtype=torch.int64),
         }
 
     # -- EnvBase hooks ------------------------------------------------------------------------
@@ -158,75 +185,96 @@ class DegradedArmEnv(EnvBase):
         self._rng = np.random.default_rng(seed)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        task_id = self._option(tensordict, "task_id")
-        if task_id is None:
-            task_id = self.task_id if self.task_id is not None else int(self._rng.integers(self.sim.num_tasks))
-        init_state_id = self._option(tensordict, "init_state_id")
-        if init_state_id is None:
-            init_state_id = int(self._rng.integers(self.sim.init_states_per_task))
-        health = self._health_command(tensordict)
-        self.sim.reset(int(task_id), int(init_state_id), self.default_health if health is None else health)
-        self._instruction = NonTensorData(self.sim.instruction)
-        self._episode = (int(task_id), int(init_state_id))
-        self._elapsed = 0
-        out = self._observation(success=False)
+        count = len(self.sims)
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        resetting = np.ones(count, dtype=bool) if reset is None else reset.reshape(count).cpu().numpy()
+        task_ids = self._episode_values(tensordict, "task_id")
+        init_state_ids = self._episode_values(tensordict, "init_state_id")
+        healths = self._episode_values(tensordict, HEALTH_COMMAND_KEY)
+        for i in np.flatnonzero(resetting):
+            sim = self.sims[i]
+            if task_ids is not None:
+                task_id = int(task_ids[i])
+            else:
+                task_id = self.task_id if self.task_id is not None else int(self._rng.integers(sim.num_tasks))
+            init_state_id = int(init_state_ids[i]) if init_state_ids is not None else int(
+                self._rng.integers(sim.init_states_per_task)
+            )
+            health = self.default_health if healths is None else validate_health(healths[i])
+            sim.reset(task_id, init_state_id, health)
+            self._instructions[i] = sim.instruction
+            self._episodes[i] = (task_id, init_state_id)
+            self._elapsed[i] = 0
+        out = self._observation(np.zeros(count, dtype=bool), rendering=resetting)
         out.update(self.full_done_spec.zero())
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        health = self._health_command(tensordict)
-        if health is not None and not np.array_equal(health, self.sim.health):
-            self.sim.set_health(health)
+        count = len(self.sims)
         action = tensordict.get("action")
         if not torch.isfinite(action).all():
             raise ValueError(f"action must be finite, got {action.tolist()}")
-        physics_ok = self.sim.step(action.detach().cpu().numpy())
-        self._elapsed += 1
-        success = physics_ok and self.sim.success()
-        truncated = not success and (not physics_ok or self._elapsed >= self.max_episode_steps)
-        out = self._observation(success)
-        out["reward"] = torch.tensor([float(success)])
-        out["terminated"] = torch.tensor([success])
-        out["truncated"] = torch.tensor([truncated])
-        out["done"] = torch.tensor([success or truncated])
+        actions = action.detach().cpu().numpy().reshape(count, ACTION_DIM)
+        healths = self._episode_values(tensordict, HEALTH_COMMAND_KEY)
+        success, truncated = np.zeros(count, dtype=bool), np.zeros(count, dtype=bool)
+        for i, sim in enumerate(self.sims):
+            if healths is not None and not np.array_equal(healths[i], sim.health):
+                sim.set_health(healths[i])
+            physics_ok = sim.step(actions[i])
+            self._elapsed[i] += 1
+            success[i] = physics_ok and sim.success()
+            truncated[i] = not success[i] and (not physics_ok or self._elapsed[i] >= self.max_episode_steps)
+        out = self._observation(success, rendering=self._elapsed % self.render_every == 0)
+        shape = (*self.batch_size, 1)
+        out["reward"] = torch.from_numpy(success.astype(np.float32)).reshape(shape)
+        out["terminated"] = torch.from_numpy(success).reshape(shape)
+        out["truncated"] = torch.from_numpy(truncated).reshape(shape)
+        out["done"] = torch.from_numpy(success | truncated).reshape(shape)
         return out
 
     @property
     def elapsed_steps(self) -> int:
-        """Steps taken in the current episode (0 right after a reset)."""
-        return self._elapsed
+        """Steps taken in the current episode (0 right after a reset) of an unbatched env."""
+        return int(self._elapsed[0]) if not self.batch_size else self._elapsed.copy()
 
     # -- helpers ------------------------------------------------------------------------------
-    @staticmethod
-    def _option(tensordict: TensorDictBase | None, key: str) -> int | None:
+    def _episode_values(self, tensordict: TensorDictBase | None, key: str) -> np.ndarray | None:
+        """``tensordict[key]`` as a numpy array with one row per simulation, or None if absent."""
         if tensordict is None or key not in tensordict.keys():
             return None
-        return int(tensordict.get(key))
+        value = tensordict.get(key).detach().cpu().numpy()
+        return value.reshape(len(self.sims), *value.shape[len(self.batch_size) :])
 
-    @staticmethod
-    def _health_command(tensordict: TensorDictBase | None) -> np.ndarray | None:
-        if tensordict is None or HEALTH_COMMAND_KEY not in tensordict.keys():
-            return None
-        return validate_health(tensordict.get(HEALTH_COMMAND_KEY).detach().cpu().numpy())
-
-    def _observation(self, success: bool) -> TensorDict:
-        health = torch.as_tensor(self.sim.health, dtype=torch.float32)
+    def _observation(self, success: np.ndarray, rendering: np.ndarray) -> TensorDict:
+        """The outputs of every env; ``rendering[i]`` renders env i's cameras, else its last frames are repeated."""
+        unbatch = (lambda x: x[0]) if not self.batch_size else (lambda x: x)
+        health = torch.from_numpy(np.stack([sim.health for sim in self.sims]).astype(np.float32))
+        episodes = torch.from_numpy(self._episodes.copy())
+        if len(set(self._instructions)) == 1:  # one shared value: much cheaper for TorchRL to carry
+            instruction = NonTensorData(self._instructions[0], batch_size=self.batch_size)
+        else:
+            instruction = NonTensorStack(*(NonTensorData(text) for text in self._instructions))
         out = TensorDict(
             {
-                "observation": {"state": torch.from_numpy(self.sim.state()), "health": health},
-                INSTRUCTION_KEY: self._instruction,
-                "success": torch.tensor([success]),
-                HEALTH_COMMAND_KEY: health.clone(),
-                "task_id": torch.tensor(self._episode[0]),
-                "init_state_id": torch.tensor(self._episode[1]),
-            }
+                "observation": {
+                    "state": unbatch(torch.from_numpy(np.stack([sim.state() for sim in self.sims]))),
+                    "health": unbatch(health),
+                },
+                INSTRUCTION_KEY: instruction,
+                "success": unbatch(torch.from_numpy(success).unsqueeze(-1)),
+                HEALTH_COMMAND_KEY: unbatch(health.clone()),
+                "task_id": unbatch(episodes[:, 0]),
+                "init_state_id": unbatch(episodes[:, 1]),
+            },
+            batch_size=self.batch_size,
         )
-        if self._elapsed % self.render_every == 0:
-            self._images = {camera: torch.from_numpy(image) for camera, image in self.sim.images().items()}
-        for camera, image in self._images.items():
-            out[image_key(camera)] = image
+        for i in np.flatnonzero(rendering):
+            self._images[i] = {camera: torch.from_numpy(image) for camera, image in self.sims[i].images().items()}
+        for camera in self._images[0]:
+            out[image_key(camera)] = unbatch(torch.stack([images[camera] for images in self._images]))
         return out
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        self.sim.close()
+        for sim in self.sims:
+            sim.close()
         super().close(raise_if_closed=raise_if_closed)

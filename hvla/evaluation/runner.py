@@ -6,6 +6,7 @@ between jobs of the same agent, so a process pool or Ray worker builds them once
 """
 
 import atexit
+import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,8 +65,9 @@ class EpisodeRunner:
                 max_episode_steps=self.max_episode_steps,
                 render_every=render_every,
             )
-            # Registered after MuJoCo's EGL set-up, so it runs before EGL's own exit hook.
-            atexit.register(base.close, raise_if_closed=False)
+            # Closed at exit in worker processes that keep their runner. Another library's EGL set-up
+            # (robosuite's, made later) may terminate the display first; then the OS frees the rest.
+            atexit.register(_close_at_exit, base)
             self._bases[base_key] = (base, None)
         base, policy = self._bases[base_key]
         condition = episode.condition
@@ -103,6 +105,11 @@ class EpisodeRunner:
             base.close(raise_if_closed=False)
         self._bases.clear()
         self._views.clear()
+
+
+def _close_at_exit(env: DegradedArmEnv) -> None:
+    with contextlib.suppress(Exception):
+        env.close(raise_if_closed=False)
 
 
 def write_rollout_video(rollout: TensorDictBase, path: Path, cameras: tuple[str, ...] = CAMERAS) -> None:
