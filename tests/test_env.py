@@ -13,7 +13,7 @@ from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from hvla.envs import GYM_ID, TASKS, DegradedArmEnv, FailureOnset, FixedHealth, RandomHealth
+from hvla.envs import GYM_ID, TASKS, DegradedArmEnv, EnvBackend, FailureOnset, FixedHealth, RandomHealth
 from hvla.envs.scene import (
     PANDA_DH,
     PANDA_FLANGE_D,
@@ -408,3 +408,14 @@ def test_render_every_repeats_frames_between_policy_looks():
     assert not torch.equal(frames[3], frames[4])  # step 4 renders afresh (the arm has moved)
     with pytest.raises(ValueError, match="render_every"):
         DegradedArmEnv(render_every=0)
+
+
+def test_env_backend_choices_are_checked():
+    with pytest.raises(ValueError, match="unknown env backend 'gazebo'"):
+        EnvBackend("gazebo")
+    with pytest.raises(ValueError, match="fast_render is a LIBERO option"):
+        EnvBackend("mujoco", fast_render=True)
+    with pytest.raises(ValueError, match="unknown env backend"):
+        DegradedArmEnv(backend="gazebo")
+    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+        DegradedArmEnv(num_envs=0)

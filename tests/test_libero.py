@@ -85,3 +85,10 @@ def test_expert_completes_a_libero_task():
         assert bool(rollout["next", "success"].any()), f"no success in {rollout.shape[0]} steps"
     finally:
         env.close()
+
+
+def test_libero_bad_options_name_the_problem():
+    with pytest.raises(ValueError, match="unknown LIBERO suite 'libero_nope'"):
+        DegradedArmEnv(backend="libero", suite="libero_nope")
+    with pytest.raises(ValueError, match="unknown cameras"):
+        DegradedArmEnv(backend="libero", cameras=("frontview",))
