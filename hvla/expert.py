@@ -102,6 +102,8 @@ class ScriptedExpert:
     def reset(self) -> None:
         """Plan the episode from the current (just reset) simulation state."""
         sim = self.sim
+        if sim.target_body is None:
+            raise ValueError(f"the scripted expert picks a bowl and places it on a plate; task {sim.task_id}'s goal is not one On(...)")
         if self._scratch is None or self._scratch.model is not sim.model:  # LIBERO's hard reset rebuilds the model
             self._scratch = mujoco.MjData(sim.model)
         health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)

@@ -58,6 +58,7 @@ def main() -> None:
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
+    parser.add_argument("--healthy-anchored", action="store_true", help="projector f(h) - f(1): healthy input = the base's")
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
     parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
     parser.add_argument("--workers", type=int, default=2)
@@ -79,7 +80,7 @@ def main() -> None:
         workers=args.workers,
     )
     dataset = open_training_dataset(data)
-    policy = HealthConditionedVLA.from_base(base)
+    policy = HealthConditionedVLA.from_base(base, healthy_anchored=args.healthy_anchored)
     check_fits(policy, dataset)
     # The frozen head keeps the normalisation statistics it was trained with (from_base copies them).
     train_config = TrainConfig.paper() if args.config == "paper" else TrainConfig(steps=600, lr=1e-3, warmup_steps=50)

@@ -1,6 +1,7 @@
 """Tests of hvla.modules: parameter counts, zero-init equivalence, normalisation, fine-tuning,
 checkpoints, the Qwen2 backbone from a local tiny checkpoint, and rollouts in a mock env."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -180,6 +181,22 @@ def test_zero_init_conditioned_equals_health_blind_until_w2_moves():
     degraded = data.clone()
     degraded[HEALTH_KEY][:, 3] = 0.1
     assert not torch.allclose(conditioned(degraded)[NORMALIZED_CHUNK_KEY], perturbed)
+
+
+def test_healthy_anchored_projector_keeps_healthy_input_exactly():
+    torch.manual_seed(0)
+    conditioned = HealthConditionedVLA(dataclasses.replace(tiny_config(), healthy_anchored=True)).eval()
+    blind = tiny_policy(use_health=False, seed=1)
+    blind.load_state_dict({k: v for k, v in conditioned.state_dict().items() if ".health_projector." not in k})
+    with torch.no_grad():
+        for parameter in conditioned.stage("health_projector").parameters():
+            parameter.normal_(std=0.5)  # as if trained
+    data = observation(4)
+    data[HEALTH_KEY][:] = 1.0
+    assert torch.equal(conditioned(data.clone())[NORMALIZED_CHUNK_KEY], blind(data.clone())[NORMALIZED_CHUNK_KEY])
+    degraded = data.clone()
+    degraded[HEALTH_KEY][:, 3] = 0.1
+    assert not torch.allclose(conditioned(degraded)[NORMALIZED_CHUNK_KEY], blind(degraded.clone())[NORMALIZED_CHUNK_KEY])
 
 
 @pytest.mark.parametrize(

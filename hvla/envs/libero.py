@@ -120,13 +120,13 @@ class LiberoSim:
         self.task_id = task_id
         robosuite_env = self._env.env
         robot = robosuite_env.robots[0]
+        model = self.model
         self._joints = np.asarray(robot._ref_joint_pos_indexes)
-        self._joint_ids = [self._env.env.sim.model._model.joint(name).id for name in robot.robot_joints]
+        self._joint_ids = [model.joint(name).id for name in robot.robot_joints]
         self._actuators = np.asarray(robot._ref_joint_actuator_indexes)
         self._fingers = np.asarray(robot._ref_gripper_joint_pos_indexes)
         if not np.array_equal(self._joints, np.arange(NUM_JOINTS)):
             raise RuntimeError(f"expected the arm's joints first in qpos, got {self._joints.tolist()}")
-        model = self._env.env.sim.model._model
         self._nominal_gain = model.actuator_gainprm[self._actuators, 0].copy()
         self._nominal_range = model.jnt_range[self._joint_ids].copy()
         self.torque_limits = model.actuator_ctrlrange[self._actuators, 1].copy()
@@ -134,9 +134,12 @@ class LiberoSim:
         self.tcp_site = int(robot.eef_site_id)
         self.finger_axis = 0  # robosuite's grip site: x across the fingers
         self._hand_body = model.body(robot.robot_model.eef_name).id
-        ((_, target, support),) = [goal for goal in robosuite_env.parsed_problem["goal_state"] if goal[0] == "on"]
-        self.target_body = robosuite_env.obj_body_id[target]
-        self.plate_body = robosuite_env.obj_body_id[support]
+        # The scripted expert's objects: the goal On(target, support) of pick-and-place tasks
+        # (every LIBERO-Spatial task); None for other goals, which the expert then refuses.
+        on_goals = [goal[1:] for goal in robosuite_env.parsed_problem["goal_state"] if goal[0].lower() == "on"]
+        target, support = on_goals[0] if len(on_goals) == 1 else (None, None)
+        self.target_body = None if target is None else robosuite_env.obj_body_id[target]
+        self.plate_body = None if support is None else robosuite_env.obj_body_id[support]
         self.grasp: GraspGeometry | None = None  # measured on the first init state
 
     # -- health -----------------------------------------------------------------------------
@@ -163,7 +166,7 @@ class LiberoSim:
             self._load_task(task_id)
         self._env.reset()  # a hard reset rebuilds the model: everything below is re-applied
         self._env.set_init_state(self._init_states[task_id][init_state_id])
-        if self.grasp is None:
+        if self.grasp is None and self.target_body is not None:
             self.grasp = GraspGeometry.measure(self.model, self.data, self.target_body, self.plate_body)
         if self.config.fast_render:
             self._speed_up_rendering()

@@ -144,14 +144,16 @@ class Simulation(Protocol):
     model: mujoco.MjModel
     data: mujoco.MjData
     health: np.ndarray
+    task_id: int | None
     num_tasks: int
     init_states_per_task: int
     tcp_site: int
     #: The column of the TCP frame along which the fingers close.
     finger_axis: int
-    target_body: int
-    plate_body: int
-    grasp: GraspGeometry
+    #: The pick-and-place objects (None where a task has no On(target, support) goal).
+    target_body: int | None
+    plate_body: int | None
+    grasp: GraspGeometry | None
     osc_kp: float
     torque_limits: np.ndarray
 

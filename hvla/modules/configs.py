@@ -155,6 +155,8 @@ class HealthVLAConfig:
     use_health: bool = True
     #: Hidden width of the Health Projector MLP (896 in the paper).
     health_hidden_dim: int = 128
+    #: Project f_h(h) - f_h(1), so a healthy arm gets the base's input exactly (not in the paper).
+    healthy_anchored: bool = False
     state_dim: int = STATE_DIM
     #: Action dims passed through normalisation unchanged: the gripper (-1 open, +1 close).
     unnormalized_action_dims: tuple[int, ...] = (ACTION_DIM - 1,)

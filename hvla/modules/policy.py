@@ -97,7 +97,7 @@ class HealthConditionedVLA(TensorDictSequential):
         )
         if config.use_health:
             stages["health_projector"] = TensorDictModule(
-                HealthProjector(config.health_hidden_dim, head.width),
+                HealthProjector(config.health_hidden_dim, head.width, config.healthy_anchored),
                 in_keys=[PROPRIO_TOKEN_KEY, HEALTH_KEY],
                 out_keys=[PROPRIO_TOKEN_KEY],
             )

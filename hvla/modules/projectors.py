@@ -47,20 +47,31 @@ class HealthProjector(nn.Module):
     one exactly until training moves them. At hidden = d = 896 it has
     7*896 + 896 + 896*896 + 896 = 810,880 parameters. Health reaches the head only through the
     adapter keys/values of the proprio token (token count unchanged).
+
+    ``healthy_anchored=True`` (not in the paper) projects f_h(h) - f_h(1): a healthy arm then gets
+    exactly the base's proprio token however the projector trains, so healthy behaviour cannot
+    drift while only the projector learns.
     """
 
-    def __init__(self, hidden_dim: int, width: int) -> None:
+    def __init__(self, hidden_dim: int, width: int, healthy_anchored: bool = False) -> None:
         super().__init__()
         self.fc1 = nn.Linear(NUM_JOINTS, hidden_dim)
         self.act = nn.GELU()
         self.fc2 = nn.Linear(hidden_dim, width)
         nn.init.zeros_(self.fc2.weight)
         nn.init.zeros_(self.fc2.bias)
+        self.healthy_anchored = healthy_anchored
+
+    def _mlp(self, health: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(health.to(self.fc1.weight.dtype))))
 
     def project(self, health: torch.Tensor) -> torch.Tensor:
         """f_h for a validated health tensor [..., 7]."""
         validate_health_batch(health)
-        return self.fc2(self.act(self.fc1(health.to(self.fc1.weight.dtype))))
+        offset = self._mlp(health)
+        if self.healthy_anchored:
+            offset = offset - self._mlp(torch.ones_like(health))
+        return offset
 
     def forward(self, proprio_token: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
         return proprio_token + self.project(health)
