@@ -419,3 +419,17 @@ def test_env_backend_choices_are_checked():
         DegradedArmEnv(backend="gazebo")
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         DegradedArmEnv(num_envs=0)
+
+
+def test_one_pass_cameras_equal_mujoco_renderer_per_camera():
+    sim = ArmSim(SimConfig(image_size=64))
+    renderer = mujoco.Renderer(sim.model, 64, 64)
+    try:
+        sim.reset(3, 2, np.ones(7))
+        sim.step(np.r_[0.5, -0.3, 0.2, 0.0, 0.0, 0.0, 1.0])
+        for camera, image in sim.images().items():
+            renderer.update_scene(sim.data, camera=camera)
+            assert np.array_equal(image, renderer.render().transpose(2, 0, 1)), camera
+    finally:
+        renderer.close()
+        sim.close()

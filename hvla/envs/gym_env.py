@@ -70,7 +70,9 @@ class DegradedArmGymEnv(gym.Env):
         return self._observation(), float(success), success, truncated, info
 
     def render(self) -> np.ndarray:
-        return self.sim.render(CAMERAS[0]).transpose(1, 2, 0)
+        if not self.sim.config.cameras:
+            raise RuntimeError("this env was built without cameras (cameras=())")
+        return self.sim.images()[self.sim.config.cameras[0]].transpose(1, 2, 0)
 
     def close(self) -> None:
         self.sim.close()

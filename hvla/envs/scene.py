@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hvla.keys import CAMERAS
+
 #: Panda modified-DH parameters (a_{i-1}, d_i, alpha_{i-1}) for joints 1..7, then the flange.
 PANDA_DH: tuple[tuple[float, float, float], ...] = (
     (0.0, 0.333, 0.0),
@@ -241,7 +243,7 @@ def scene_xml(image_size: int = 128) -> str:
     """The full MJCF document. ``image_size`` sizes the offscreen framebuffer."""
     agent_pos = np.array([1.25, 0.0, 0.95])
     agent_xyaxes = _look_at_xyaxes(agent_pos, np.array([0.55, 0.0, 0.0]))
-    framebuffer = max(image_size, 256)
+    framebuffer = max(image_size * len(CAMERAS), 256)  # the cameras render side by side
     return f"""
 <mujoco model="hvla_arm">
   <compiler angle="radian" autolimits="true"/>

@@ -134,6 +134,45 @@ class GraspGeometry:
         return cls(float(np.mean(bowl_high[:2] - bowl_low[:2]) / 2), float(bowl_high[2]), float(plate_high[2]))
 
 
+class MultiCameraRenderer:
+    """Renders several fixed cameras side by side in one offscreen pass with one read-back.
+
+    The images are pixel-identical to one ``mujoco.Renderer`` call per camera (tested), and
+    about 25% cheaper in software GL, where per-call overhead is a large part of a small frame.
+    Needs an offscreen framebuffer ``size * len(cameras)`` wide (``scene_xml`` sizes it).
+    """
+
+    def __init__(self, model: mujoco.MjModel, size: int, cameras: tuple[str, ...]) -> None:
+        self.size = size
+        self._gl_context = mujoco.GLContext(size * len(cameras), size)
+        self._gl_context.make_current()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._scene = mujoco.MjvScene(model, maxgeom=10_000)
+        self._option, self._perturb, self._camera = mujoco.MjvOption(), mujoco.MjvPerturb(), mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera_ids = [model.camera(name).id for name in cameras]
+        self._pixels = np.empty((size, size * len(cameras), 3), dtype=np.uint8)
+
+    def render(self, model: mujoco.MjModel, data: mujoco.MjData) -> list[np.ndarray]:
+        """uint8 [3, size, size] per camera, in the constructor's order."""
+        self._gl_context.make_current()
+        size = self.size
+        for slot, camera_id in enumerate(self._camera_ids):
+            self._camera.fixedcamid = camera_id
+            mujoco.mjv_updateScene(
+                model, data, self._option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+            )
+            mujoco.mjr_render(mujoco.MjrRect(slot * size, 0, size, size), self._scene, self._context)
+        mujoco.mjr_readPixels(self._pixels, None, mujoco.MjrRect(0, 0, self._pixels.shape[1], size), self._context)
+        upright = self._pixels[::-1]  # OpenGL reads bottom-up
+        return [np.ascontiguousarray(upright[:, i * size : (i + 1) * size].transpose(2, 0, 1)) for i in range(len(self._camera_ids))]
+
+    def close(self) -> None:
+        self._context.free()
+        self._gl_context.free()
+
+
 class Simulation(Protocol):
     """What :class:`~hvla.envs.DegradedArmEnv` and the scripted expert need of a simulation backend.
 
@@ -188,7 +227,7 @@ class ArmSim:
         self.plate_body = self.model.body("plate").id
         self._finger_qpos = [self.model.joint(name).qposadr[0] for name in ("finger_left", "finger_right")]
         self._renderer = (
-            mujoco.Renderer(self.model, config.image_size, config.image_size) if config.cameras else None
+            MultiCameraRenderer(self.model, config.image_size, config.cameras) if config.cameras else None
         )
         self.health = np.ones(NUM_JOINTS)
         self.task_id = 0
@@ -267,15 +306,11 @@ class ArmSim:
             [self.data.site_xpos[self.tcp_site], quat_to_axis_angle(quat), self.data.qpos[self._finger_qpos]]
         ).astype(np.float32)
 
-    def render(self, camera: str) -> np.ndarray:
-        """uint8 [3, H, W] image from a named camera."""
-        if self._renderer is None:
-            raise RuntimeError("this simulation was built without cameras (SimConfig.cameras is empty)")
-        self._renderer.update_scene(self.data, camera=camera)
-        return np.ascontiguousarray(self._renderer.render().transpose(2, 0, 1))
-
     def images(self) -> dict[str, np.ndarray]:
-        return {camera: self.render(camera) for camera in self.config.cameras}
+        """uint8 [3, H, W] per configured camera (none if ``SimConfig.cameras`` is empty)."""
+        if self._renderer is None:
+            return {}
+        return dict(zip(self.config.cameras, self._renderer.render(self.model, self.data), strict=True))
 
     def success(self) -> bool:
         """The target bowl is on the plate (LIBERO's On): in contact, above it, close to its centre in xy."""
