@@ -63,12 +63,14 @@ def test_health_is_reapplied_after_every_hard_reset(env):
     lower, upper = model.jnt_range[1]
     assert upper - lower == pytest.approx(0.5 * 2 * 1.7628, abs=1e-6)
     push = TensorDict(action=torch.tensor([0.0, 0.0, -1.0, 0.0, 1.0, 0.0, -1.0]), health=torch.tensor(health))
+    others = [0, 2, 4, 5, 6]
+    before = data.qpos[others].copy()
     elbow = []
     for _ in range(10):
         env.step(push)
         elbow.append(env.sim.data.qpos[3])
     assert np.abs(np.array(elbow) - start).max() < 1e-2
-    assert np.ptp(env.sim.data.qpos[[0, 2, 4]]) > 0 or np.abs(env.sim.data.qvel[:7]).max() > 0
+    assert np.abs(env.sim.data.qpos[others] - before).max() > 1e-2  # the healthy joints did move
 
 
 def test_failure_onset_on_libero(env):

@@ -233,8 +233,8 @@ class DegradedArmEnv(EnvBase):
         return out
 
     @property
-    def elapsed_steps(self) -> int:
-        """Steps taken in the current episode (0 right after a reset) of an unbatched env."""
+    def elapsed_steps(self) -> int | np.ndarray:
+        """Steps taken in the current episode (0 right after a reset): an int, or one per env if batched."""
         return int(self._elapsed[0]) if not self.batch_size else self._elapsed.copy()
 
     # -- helpers ------------------------------------------------------------------------------
@@ -271,7 +271,10 @@ class DegradedArmEnv(EnvBase):
         for i in np.flatnonzero(rendering):
             self._images[i] = {camera: torch.from_numpy(image) for camera, image in self.sims[i].images().items()}
         for camera in self._images[0]:
-            out[image_key(camera)] = unbatch(torch.stack([images[camera] for images in self._images]))
+            if self.batch_size:
+                out[image_key(camera)] = torch.stack([images[camera] for images in self._images])
+            else:
+                out[image_key(camera)] = self._images[0][camera]  # no copy for one env
         return out
 
     def close(self, *, raise_if_closed: bool = True) -> None:
