@@ -24,7 +24,7 @@ import torch
 from torchrl.envs import ParallelEnv
 
 from hvla.envs import DegradedArmEnv, EnvBackend
-from hvla.envs.sim import ArmSim, SimConfig
+from hvla.envs.sim import ArmSim, MultiCameraRenderer, SimConfig
 
 
 def physics_bound(steps: int) -> float:
@@ -48,6 +48,30 @@ def sim_core(steps: int, cameras: tuple[str, ...], size: int, physics_steps_per_
     rate = steps / (time.perf_counter() - start)
     sim.close()
     return rate
+
+
+def box_tessellation(frames: int, size: int = 128) -> tuple[float, float, float]:
+    """Two-camera frame time (ms) with MuJoCo's default box tessellation (4x4 quads per face) and
+    ours (1), and the share of pixels that differ, over the first init state of every task."""
+    two = ("agentview", "wrist")
+    timings, images = [], []
+    for numquads in (4, 1):
+        sim = ArmSim(SimConfig(cameras=()))
+        sim.model.vis.quality.numquads = numquads  # read when the renderer builds its display lists
+        renderer = MultiCameraRenderer(sim.model, size, two)
+        shots = []
+        for task in range(sim.num_tasks):
+            sim.reset(task, 0, np.ones(7))
+            shots += renderer.render(sim.model, sim.data)
+        start = time.perf_counter()
+        for _ in range(frames):
+            renderer.render(sim.model, sim.data)
+        timings.append((time.perf_counter() - start) / frames * 1e3)
+        images.append(np.stack(shots))
+        renderer.close()
+        sim.close()
+    differing = float(np.any(images[0] != images[1], axis=1).mean())
+    return timings[0], timings[1], differing
 
 
 def tracking(physics_steps_per_control: int) -> np.ndarray:
@@ -137,6 +161,11 @@ def main() -> None:
         print(f"| {what:40s} | {cameras:12s} | {envs:4d} | {rate:11.0f} |")
     if not args.no_libero and importlib.util.find_spec("libero") is not None:
         compare_with_libero(args.libero_steps)
+    default_ms, ours_ms, differing = box_tessellation(args.steps)
+    print(
+        f"\ntwo 128x128 cameras, one frame: MuJoCo's default box tessellation {default_ms:.2f} ms, ours (numquads=1) "
+        f"{ours_ms:.2f} ms ({default_ms / ours_ms:.2f}x); pixels that differ: {100 * differing:.4f}%"
+    )
     every, held = tracking(1), tracking(5)
     print(
         f"\neef displacement over 32 saturated steps: OSC every physics step {np.round(every, 4)} m, "

@@ -79,6 +79,9 @@ def main() -> None:
     parser.add_argument("--advantage", choices=["group", "gae"], default=None)
     parser.add_argument("--group-size", type=int, default=None)
     parser.add_argument("--shaping-coef", type=float, default=None, help="potential-based bowl-to-plate shaping (gae only)")
+    parser.add_argument("--num-degraded", type=int, nargs="+", default=None, help="degraded joints per episode (choices, default 1 2)")
+    parser.add_argument("--weakness", type=float, nargs=2, default=None, metavar=("LO", "HI"), help="weakness range (default 0.2 0.95)")
+    parser.add_argument("--healthy-probability", type=float, default=None, help="share of healthy episodes (default 0.1)")
     parser.add_argument("--num-envs", type=int, default=None, help="envs stepped in parallel processes")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
@@ -108,6 +111,9 @@ def main() -> None:
             ("advantage", args.advantage),
             ("group_size", args.group_size),
             ("shaping_coef", args.shaping_coef),
+            ("num_degraded", None if args.num_degraded is None else tuple(args.num_degraded)),
+            ("weakness", None if args.weakness is None else tuple(args.weakness)),
+            ("healthy_probability", args.healthy_probability),
             ("num_envs", args.num_envs),
             ("seed", args.seed),
         )

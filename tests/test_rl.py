@@ -180,6 +180,19 @@ def test_a_chunk_whose_episode_succeeds_midway_is_rewarded_and_observed_at_its_e
     assert chunk["next", *PRIVILEGED_STATE_KEY][-1].item() == pytest.approx(steps / 40)
 
 
+def test_the_policy_sees_a_fresh_render_after_each_chunk():
+    env = RefineEnvFactory(RefineConfig.tiny(advantage="gae", max_episode_steps=40), IMAGE, (0,), chunk_size=4)()
+    observation = env.reset()
+    observation[ACTION_CHUNK_KEY] = torch.full((4, 7), 0.5)
+    chunk = env.step(observation)
+    fresh = env.base_env.sim.images()
+    env.close()
+    assert env.base_env.render_every == 4 and env.base_env.elapsed_steps == 4
+    for camera, image in fresh.items():
+        assert torch.equal(chunk["next", "observation", "image", camera], torch.from_numpy(image))
+        assert not torch.equal(chunk["next", "observation", "image", camera], observation["observation", "image", camera])
+
+
 def test_episode_starts_repeat_each_start_for_a_group():
     env = TransformedEnv(
         DegradedArmEnv(cameras=(), max_episode_steps=16), EpisodeStarts(RandomHealth((1, 2), seed=0), repeats=2, seed=0)

@@ -9,6 +9,10 @@ the bowls are free bodies.
 
 Visual settings are chosen for software rendering: no shadows, no multisampling, no
 reflections, no skybox, no visible planes, coarse tessellation (see ``benchmarks/env_throughput.py``).
+Boxes are drawn as 12 triangles (``numquads="1"``; MuJoCo's default splits each face into 4x4
+quads for per-vertex lighting): the lights are directional without specular, so a face's shade
+is constant anyway; it halves the cost of a two-camera frame and changes about 0.002% of the
+pixels (edge tie-breaks).
 """
 
 from dataclasses import dataclass
@@ -251,7 +255,7 @@ def scene_xml(image_size: int = 128) -> str:
     <flag warmstart="enable" multiccd="enable"/>
   </option>
   <visual>
-    <quality shadowsize="0" offsamples="0" numslices="10" numstacks="4"/>
+    <quality shadowsize="0" offsamples="0" numslices="10" numstacks="4" numquads="1"/>
     <global offwidth="{framebuffer}" offheight="{framebuffer}"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
     <map znear="0.01"/>

@@ -295,6 +295,8 @@ class RefineEnvFactory:
     config: RefineConfig
     image_size: int
     seed: tuple[int, ...]
+    #: The policy's chunk size: cameras render only at the steps where the policy looks.
+    chunk_size: int = CHUNK_SIZE
 
     def __call__(self) -> TransformedEnv:
         config = self.config
@@ -306,7 +308,9 @@ class RefineEnvFactory:
             seed=[*self.seed, 0],
         )
         repeats = config.group_size if config.advantage == "group" else 1
-        env = DegradedArmEnv(image_size=self.image_size, max_episode_steps=config.max_episode_steps)
+        env = DegradedArmEnv(
+            image_size=self.image_size, max_episode_steps=config.max_episode_steps, render_every=self.chunk_size
+        )
         return TransformedEnv(
             env,
             # PrivilegedState goes before MultiAction: transforms after it skip the chunk an episode ends in.
@@ -314,9 +318,13 @@ class RefineEnvFactory:
         )
 
 
-def make_refine_env(config: RefineConfig, image_size: int, seed: Sequence[int]) -> EnvBase:
-    """``config.num_envs`` chunk-level envs (a ``ParallelEnv`` when more than one), each with its own starts."""
-    factories = [RefineEnvFactory(config, image_size, (*seed, worker)) for worker in range(config.num_envs)]
+def make_refine_env(config: RefineConfig, image_size: int, seed: Sequence[int], chunk_size: int = CHUNK_SIZE) -> EnvBase:
+    """``config.num_envs`` chunk-level envs (a ``ParallelEnv`` when more than one), each with its own starts.
+
+    The chunk is executed open-loop, so the policy only sees the frames after a chunk's last
+    step: the cameras render there (``render_every=chunk_size``) and nowhere else.
+    """
+    factories = [RefineEnvFactory(config, image_size, (*seed, worker), chunk_size) for worker in range(config.num_envs)]
     return factories[0]() if config.num_envs == 1 else ParallelEnv(config.num_envs, factories)
 
 
@@ -442,7 +450,7 @@ def refine(
         else group_advantage(config.group_size, config.drop_uniform_groups)
     )
 
-    env = make_refine_env(config, policy.config.backbone.image_size, (config.seed, iteration))
+    env = make_refine_env(config, policy.config.backbone.image_size, (config.seed, iteration), policy.config.head.chunk_size)
     collector = Collector(
         env,
         make_exploration_policy(actor, policy),
