@@ -7,14 +7,23 @@ cameras, one env, ``ParallelEnv`` workers, and the in-process batched env (``num
 simulations stepped in one call on one core). Single-process rows use one thread (one core).
 With the ``libero`` extra installed, the same TorchRL rollouts run on the LIBERO backend
 (same cameras and resolution, LIBERO's default and ``fast_render`` visuals) and the ratio
-ours / LIBERO is printed (``--no-libero`` skips them).
+ours / LIBERO is printed (``--no-libero`` skips them). Each of our rows is the median of
+``--repeats`` runs with its range (this machine's speed drifts by +-25% within minutes).
+Also printed: the two-camera frame with MuJoCo's default box tessellation vs ours, and the
+simulation core with llvmpipe's default worker threads vs none (``LP_NUM_THREADS=0``, what
+``import hvla`` sets), the latter in a child process since the driver reads it at start-up.
 
-    python benchmarks/env_throughput.py [--steps 400] [--workers 2] [--libero-steps 40]
+    python benchmarks/env_throughput.py [--steps 400] [--repeats 3] [--workers 2] [--libero-steps 40]
 """
 
 import argparse
 import importlib.util
+import os
+import statistics
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 from functools import partial
 
 import hvla  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
@@ -48,6 +57,24 @@ def sim_core(steps: int, cameras: tuple[str, ...], size: int, physics_steps_per_
     rate = steps / (time.perf_counter() - start)
     sim.close()
     return rate
+
+
+def repeated(measure: Callable[[], float], repeats: int) -> tuple[float, float, float]:
+    """(median, min, max) of ``repeats`` calls of ``measure``."""
+    rates = [measure() for _ in range(repeats)]
+    return statistics.median(rates), min(rates), max(rates)
+
+
+def sim_core_with_render_threads(threads: int, steps: int, repeats: int) -> tuple[float, float, float]:
+    """The two-camera simulation core in a child process whose llvmpipe uses ``threads`` worker threads."""
+    code = (
+        "import sys; sys.path.insert(0, 'benchmarks'); import env_throughput as e; "
+        f"print(*e.repeated(lambda: e.sim_core({steps}, ('agentview', 'wrist'), 128), {repeats}))"
+    )
+    env = {**os.environ, "LP_NUM_THREADS": str(threads)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    median, low, high = map(float, out.stdout.split()[-3:])
+    return median, low, high
 
 
 def box_tessellation(frames: int, size: int = 128) -> tuple[float, float, float]:
@@ -132,43 +159,53 @@ def compare_with_libero(steps: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--repeats", type=int, default=3, help="runs per row (median and range printed)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--num-envs", type=int, nargs="*", default=[4, 8], help="in-process batched env sizes")
     parser.add_argument("--libero-steps", type=int, default=40, help="steps per LIBERO row (it is slow)")
     parser.add_argument("--no-libero", action="store_true", help="skip the LIBERO comparison")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    two = ("agentview", "wrist")
-    rows = [
-        ("raw mj_step x25 (physics bound)", "-", 1, physics_bound(args.steps * 4)),
-        ("sim core, OSC every physics step", "state only", 1, sim_core(args.steps, (), 128, 1)),
-        ("sim core, OSC every 5 steps (default)", "state only", 1, sim_core(args.steps, (), 128)),
-        ("sim core", "2 x 128x128", 1, sim_core(args.steps, two, 128)),
-        ("TorchRL env.rollout", "state only", 1, torchrl_rollout(args.steps, (), 128)),
-        ("TorchRL env.rollout", "2 x 128x128", 1, torchrl_rollout(args.steps, two, 128)),
-        ("TorchRL env.rollout", "2 x 256x256", 1, torchrl_rollout(args.steps // 2, two, 256)),
-        ("TorchRL ParallelEnv", "state only", args.workers, torchrl_rollout(args.steps, (), 128, args.workers)),
-        ("TorchRL ParallelEnv", "2 x 128x128", args.workers, torchrl_rollout(args.steps, two, 128, args.workers)),
+    two, steps = ("agentview", "wrist"), args.steps
+    rows: list[tuple[str, str, int, Callable[[], float]]] = [
+        ("raw mj_step x25 (physics bound)", "-", 1, partial(physics_bound, steps * 4)),
+        ("sim core, OSC every physics step", "state only", 1, partial(sim_core, steps, (), 128, 1)),
+        ("sim core, OSC every 5 steps (default)", "state only", 1, partial(sim_core, steps, (), 128)),
+        ("sim core", "2 x 128x128", 1, partial(sim_core, steps, two, 128)),
+        ("TorchRL env.rollout", "state only", 1, partial(torchrl_rollout, steps, (), 128)),
+        ("TorchRL env.rollout", "2 x 128x128", 1, partial(torchrl_rollout, steps, two, 128)),
+        ("TorchRL env.rollout", "2 x 256x256", 1, partial(torchrl_rollout, steps // 2, two, 256)),
+        ("TorchRL ParallelEnv", "state only", args.workers, partial(torchrl_rollout, steps, (), 128, args.workers)),
+        ("TorchRL ParallelEnv", "2 x 128x128", args.workers, partial(torchrl_rollout, steps, two, 128, args.workers)),
     ]
     for n in args.num_envs:
+        what = f"TorchRL env.rollout, num_envs={n} (1 core)"
         rows += [
-            (f"TorchRL env.rollout, num_envs={n} (1 core)", "state only", n, torchrl_rollout(args.steps // n, (), 128, num_envs=n)),
-            (f"TorchRL env.rollout, num_envs={n} (1 core)", "2 x 128x128", n, torchrl_rollout(args.steps // n, two, 128, num_envs=n)),
+            (what, "state only", n, partial(torchrl_rollout, steps // n, (), 128, num_envs=n)),
+            (what, "2 x 128x128", n, partial(torchrl_rollout, steps // n, two, 128, num_envs=n)),
         ]
-    print(f"| {'what':40s} | {'cameras':12s} | envs | env steps/s |")
-    print(f"|{'-' * 42}|{'-' * 14}|------|-------------|")
-    for what, cameras, envs, rate in rows:
-        print(f"| {what:40s} | {cameras:12s} | {envs:4d} | {rate:11.0f} |")
+    print(f"| {'what':40s} | {'cameras':12s} | envs | env steps/s (median) | range |")
+    print(f"|{'-' * 42}|{'-' * 14}|------|----------------------|-------|")
+    for what, cameras, envs, measure in rows:
+        median, low, high = repeated(measure, args.repeats)
+        print(f"| {what:40s} | {cameras:12s} | {envs:4d} | {median:20.0f} | {low:.0f}-{high:.0f} |", flush=True)
     if not args.no_libero and importlib.util.find_spec("libero") is not None:
         compare_with_libero(args.libero_steps)
-    default_ms, ours_ms, differing = box_tessellation(args.steps)
+    default_ms, ours_ms, differing = box_tessellation(steps)
     print(
         f"\ntwo 128x128 cameras, one frame: MuJoCo's default box tessellation {default_ms:.2f} ms, ours (numquads=1) "
         f"{ours_ms:.2f} ms ({default_ms / ours_ms:.2f}x); pixels that differ: {100 * differing:.4f}%"
     )
+    cpus = os.cpu_count() or 1
+    threaded, inline = (sim_core_with_render_threads(t, steps, args.repeats) for t in (cpus, 0))
+    print(
+        f"sim core, 2 x 128x128: llvmpipe with {cpus} worker threads (its default) {threaded[0]:.0f} steps/s "
+        f"({threaded[1]:.0f}-{threaded[2]:.0f}), without (LP_NUM_THREADS=0, hvla's default) {inline[0]:.0f} "
+        f"({inline[1]:.0f}-{inline[2]:.0f}): {inline[0] / threaded[0]:.2f}x"
+    )
     every, held = tracking(1), tracking(5)
     print(
-        f"\neef displacement over 32 saturated steps: OSC every physics step {np.round(every, 4)} m, "
+        f"eef displacement over 32 saturated steps: OSC every physics step {np.round(every, 4)} m, "
         f"every 5 steps {np.round(held, 4)} m (largest difference {np.abs(every - held).max() * 1000:.1f} mm)"
     )
 

@@ -5,6 +5,10 @@ import os
 # Headless by default: MuJoCo picks its OpenGL backend when it is first imported.
 # Set MUJOCO_GL=glfw (or osmesa) before importing hvla to override.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's software rasterizer (llvmpipe, what EGL gives without a GPU) draws our small frames
+# fastest in the calling thread: its worker threads cost more in hand-offs than they save and
+# compete with the physics (benchmarks/env_throughput.py compares). Other GL drivers ignore it.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from hvla.health import JOINT_NAMES, NUM_JOINTS, health_from_weakness, validate_health
 from hvla.keys import (

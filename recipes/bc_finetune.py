@@ -7,7 +7,8 @@
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
 one with ``recipes/pretrain.py``'s defaults if it is missing), (2) records the fine-tuning data
-with the health-aware expert if ``outputs/data/finetune`` is missing (cached for the next run):
+with the health-aware expert if ``outputs/data/finetune`` is missing (cached for the next run;
+other ``--episodes-per-cell`` / ``--healthy-per-task`` sizes get their own directory):
 every joint x paper weakness level x task plus healthy episodes, successful ones only,
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
 queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
@@ -38,6 +39,13 @@ SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 def finetune_plan(episodes_per_cell: int, healthy_per_task: int) -> list[EpisodeSpec]:
     """Every task x joint x paper level (init states 0..), plus healthy episodes (init states 20..)."""
     return grid_plan(episodes_per_cell) + healthy_plan(healthy_per_task, first_init_state=20)
+
+
+def default_data_root(episodes_per_cell: int, healthy_per_task: int) -> Path:
+    """Where the recorded fine-tuning data is cached: one directory per plan size."""
+    if (episodes_per_cell, healthy_per_task) == (1, 5):
+        return Path("outputs/data/finetune")
+    return Path(f"outputs/data/finetune_{episodes_per_cell}per_cell_{healthy_per_task}healthy")
 
 
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
@@ -74,7 +82,7 @@ def main() -> None:
         print(f"no base checkpoint at {base}: pretraining one (recipes/pretrain.py)")
         subprocess.run([sys.executable, str(Path(__file__).with_name("pretrain.py")), "--export", str(base)], check=True)
     data = args.data or ensure_dataset(
-        Path("outputs/data/finetune"),
+        default_data_root(args.episodes_per_cell, args.healthy_per_task),
         finetune_plan(args.episodes_per_cell, args.healthy_per_task),
         ExpertEpisodes(),
         workers=args.workers,
