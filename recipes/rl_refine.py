@@ -13,7 +13,8 @@ joints, weakness uniform in [0.2, 0.95], 10% healthy); one decision is one 8-ste
 advantage is GRPO-style over groups of rollouts from the same start (``--advantage group``) or
 GAE with a value head (``--advantage gae``); ClipPPOLoss updates the Health Projector, the action
 queries and the RL heads (resumable from ``<output>/latest``), (4) evaluates the refined policy
-on the same grid and prints both, and (5) prints the measured speed and the wall time projected
+on the same grid, prints both and writes tables, ``cells.csv`` and heatmaps under
+``<output>/evaluation``, and (5) prints the measured speed and the wall time projected
 for the default run from it.
 """
 
@@ -30,7 +31,7 @@ from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.keys import CHUNK_SIZE
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.objectives.rl import RefineConfig, refine
-from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown
+from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 
 BC_CHECKPOINT = Path("outputs/finetune/model")
 #: Evaluation uses init states from here on; refinement draws from 0..39.
@@ -131,6 +132,8 @@ def main() -> None:
 
     if evaluating:
         records = evaluate_models([CheckpointAgent(checkpoint, "bc"), CheckpointAgent(result.model_dir, "rl")], args)
+        write_report(records, args.output / "evaluation", ["bc", "rl"], PAPER_WEAKNESS_LEVELS, args.eval_joints)
+        print(f"tables, cells.csv and heatmaps: {args.output / 'evaluation'}")
         print(to_markdown(comparison_table(records, ["bc", "rl"], PAPER_WEAKNESS_LEVELS, args.eval_joints)))
         degraded = records[records["condition"] != "healthy"].groupby("model")["success"]
         rates, counts = degraded.mean() * 100, degraded.size()
