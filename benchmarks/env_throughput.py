@@ -17,6 +17,7 @@ simulation core with llvmpipe's default worker threads vs none (``LP_NUM_THREADS
 """
 
 import argparse
+import hashlib
 import importlib.util
 import os
 import statistics
@@ -65,16 +66,30 @@ def repeated(measure: Callable[[], float], repeats: int) -> tuple[float, float, 
     return statistics.median(rates), min(rates), max(rates)
 
 
-def sim_core_with_render_threads(threads: int, steps: int, repeats: int) -> tuple[float, float, float]:
-    """The two-camera simulation core in a child process whose llvmpipe uses ``threads`` worker threads."""
+def frame_digest(size: int = 128) -> str:
+    """SHA-1 of both cameras' frames at the first init state of every task (to compare renderers)."""
+    sim = ArmSim(SimConfig(image_size=size, cameras=("agentview", "wrist")))
+    digest = hashlib.sha1()
+    for task in range(sim.num_tasks):
+        sim.reset(task, 0, np.ones(7))
+        for image in sim.images().values():
+            digest.update(image.tobytes())
+    sim.close()
+    return digest.hexdigest()
+
+
+def sim_core_with_render_threads(threads: int, steps: int, repeats: int) -> tuple[float, float, float, str]:
+    """The two-camera simulation core in a child process whose llvmpipe uses ``threads`` worker
+    threads: (median, min, max) steps/s and the child's :func:`frame_digest`."""
     code = (
         "import sys; sys.path.insert(0, 'benchmarks'); import env_throughput as e; "
-        f"print(*e.repeated(lambda: e.sim_core({steps}, ('agentview', 'wrist'), 128), {repeats}))"
+        f"print(*e.repeated(lambda: e.sim_core({steps}, ('agentview', 'wrist'), 128), {repeats}), e.frame_digest())"
     )
     env = {**os.environ, "LP_NUM_THREADS": str(threads)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    median, low, high = map(float, out.stdout.split()[-3:])
-    return median, low, high
+    *rates, digest = out.stdout.split()[-4:]
+    median, low, high = map(float, rates)
+    return median, low, high, digest
 
 
 def box_tessellation(frames: int, size: int = 128) -> tuple[float, float, float]:
@@ -201,7 +216,7 @@ def main() -> None:
     print(
         f"sim core, 2 x 128x128: llvmpipe with {cpus} worker threads (its default) {threaded[0]:.0f} steps/s "
         f"({threaded[1]:.0f}-{threaded[2]:.0f}), without (LP_NUM_THREADS=0, hvla's default) {inline[0]:.0f} "
-        f"({inline[1]:.0f}-{inline[2]:.0f}): {inline[0] / threaded[0]:.2f}x"
+        f"({inline[1]:.0f}-{inline[2]:.0f}): {inline[0] / threaded[0]:.2f}x; identical frames: {threaded[3] == inline[3]}"
     )
     every, held = tracking(1), tracking(5)
     print(

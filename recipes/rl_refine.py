@@ -79,6 +79,7 @@ def main() -> None:
     parser.add_argument("--episodes-per-iteration", type=int, default=None)
     parser.add_argument("--advantage", choices=["group", "gae"], default=None)
     parser.add_argument("--group-size", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None, help="policy learning rate (default 1e-4)")
     parser.add_argument("--shaping-coef", type=float, default=None, help="potential-based bowl-to-plate shaping (gae only)")
     parser.add_argument("--num-degraded", type=int, nargs="+", default=None, help="degraded joints per episode (choices, default 1 2)")
     parser.add_argument("--weakness", type=float, nargs=2, default=None, metavar=("LO", "HI"), help="weakness range (default 0.2 0.95)")
@@ -111,6 +112,7 @@ def main() -> None:
             ("episodes_per_iteration", args.episodes_per_iteration),
             ("advantage", args.advantage),
             ("group_size", args.group_size),
+            ("lr", args.lr),
             ("shaping_coef", args.shaping_coef),
             ("num_degraded", None if args.num_degraded is None else tuple(args.num_degraded)),
             ("weakness", None if args.weakness is None else tuple(args.weakness)),
