@@ -66,16 +66,23 @@ def repeated(measure: Callable[[], float], repeats: int) -> tuple[float, float, 
     return statistics.median(rates), min(rates), max(rates)
 
 
-def frame_digest(size: int = 128) -> str:
-    """SHA-1 of both cameras' frames at the first init state of every task (to compare renderers)."""
-    sim = ArmSim(SimConfig(image_size=size, cameras=("agentview", "wrist")))
-    digest = hashlib.sha1()
+def task_start_frames(sim: ArmSim, renderer: MultiCameraRenderer) -> np.ndarray:
+    """Every camera's frame at the first init state of every task, stacked [N, 3, H, W]."""
+    frames = []
     for task in range(sim.num_tasks):
         sim.reset(task, 0, np.ones(7))
-        for image in sim.images().values():
-            digest.update(image.tobytes())
+        frames += renderer.render(sim.model, sim.data)
+    return np.stack(frames)
+
+
+def frame_digest(size: int = 128) -> str:
+    """SHA-1 of :func:`task_start_frames` with both cameras (to compare GL settings)."""
+    sim = ArmSim(SimConfig(cameras=()))
+    renderer = MultiCameraRenderer(sim.model, size, ("agentview", "wrist"))
+    digest = hashlib.sha1(task_start_frames(sim, renderer).tobytes()).hexdigest()
+    renderer.close()
     sim.close()
-    return digest.hexdigest()
+    return digest
 
 
 def sim_core_with_render_threads(threads: int, steps: int, repeats: int) -> tuple[float, float, float, str]:
@@ -92,28 +99,27 @@ def sim_core_with_render_threads(threads: int, steps: int, repeats: int) -> tupl
     return median, low, high, digest
 
 
-def box_tessellation(frames: int, size: int = 128) -> tuple[float, float, float]:
+def box_tessellation(frames: int, size: int = 128) -> tuple[float, float, float, str]:
     """Two-camera frame time (ms) with MuJoCo's default box tessellation (4x4 quads per face) and
-    ours (1), and the share of pixels that differ, over the first init state of every task."""
+    ours (1), the share of pixels of :func:`task_start_frames` that differ, and the visible geoms."""
     two = ("agentview", "wrist")
     timings, images = [], []
     for numquads in (4, 1):
         sim = ArmSim(SimConfig(cameras=()))
         sim.model.vis.quality.numquads = numquads  # read when the renderer builds its display lists
         renderer = MultiCameraRenderer(sim.model, size, two)
-        shots = []
-        for task in range(sim.num_tasks):
-            sim.reset(task, 0, np.ones(7))
-            shots += renderer.render(sim.model, sim.data)
+        images.append(task_start_frames(sim, renderer))
         start = time.perf_counter()
         for _ in range(frames):
             renderer.render(sim.model, sim.data)
         timings.append((time.perf_counter() - start) / frames * 1e3)
-        images.append(np.stack(shots))
         renderer.close()
+        visible = sim.model.geom_group < 3
+        boxes = int((sim.model.geom_type[visible] == mujoco.mjtGeom.mjGEOM_BOX).sum())
+        geoms = f"{boxes} of {int(visible.sum())} visible geoms are boxes"
         sim.close()
     differing = float(np.any(images[0] != images[1], axis=1).mean())
-    return timings[0], timings[1], differing
+    return timings[0], timings[1], differing, geoms
 
 
 def tracking(physics_steps_per_control: int) -> np.ndarray:
@@ -206,10 +212,10 @@ def main() -> None:
         print(f"| {what:40s} | {cameras:12s} | {envs:4d} | {median:20.0f} | {low:.0f}-{high:.0f} |", flush=True)
     if not args.no_libero and importlib.util.find_spec("libero") is not None:
         compare_with_libero(args.libero_steps)
-    default_ms, ours_ms, differing = box_tessellation(steps)
+    default_ms, ours_ms, differing, geoms = box_tessellation(steps)
     print(
-        f"\ntwo 128x128 cameras, one frame: MuJoCo's default box tessellation {default_ms:.2f} ms, ours (numquads=1) "
-        f"{ours_ms:.2f} ms ({default_ms / ours_ms:.2f}x); pixels that differ: {100 * differing:.4f}%"
+        f"\ntwo 128x128 cameras, one frame ({geoms}): MuJoCo's default box tessellation {default_ms:.2f} ms, "
+        f"ours (numquads=1) {ours_ms:.2f} ms ({default_ms / ours_ms:.2f}x); pixels that differ: {100 * differing:.4f}%"
     )
     cpus = os.cpu_count() or 1
     threaded, inline = (sim_core_with_render_threads(t, steps, args.repeats) for t in (cpus, 0))

@@ -70,6 +70,8 @@ class HealthProjector(nn.Module):
         validate_health_batch(health)
         offset = self._mlp(health)
         if self.healthy_anchored:
+            # Same shape as ``health`` on purpose: a [7] or [1, 7] input takes another matmul kernel,
+            # whose last bits differ, and a healthy arm would no longer get exactly zero.
             offset = offset - self._mlp(torch.ones_like(health))
         return offset
 
