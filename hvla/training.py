@@ -232,10 +232,17 @@ def _resume(output_dir, policy, optimizer, scheduler, config, history) -> tuple[
     if checkpoint is None:
         return 0, None
     state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
-    check_same_settings(output_dir, state["config"], dataclasses.asdict(config), free=("steps", "num_workers"))
+    free = ["steps", "num_workers"]
+    saved_schedule = TrainConfig(**state["config"])
+    if all(saved_schedule.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
+        # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.
+        free += ["warmup_steps", "decay_step", "decay_factor"]
+    check_same_settings(output_dir, state["config"], dataclasses.asdict(config), free=free)
     load_policy_weights(policy, checkpoint)
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
+    for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
+        group["lr"] = base_lr * config.learning_rate_factor(scheduler.last_epoch)  # the next step's, under this schedule
     history.extend(state["history"])
     print(f"resuming {output_dir} from step {state['step']}")
     return int(state["step"]), state["rng"]

@@ -118,6 +118,20 @@ def test_resume_with_other_settings_is_refused(dataset_root, tmp_path):
         train(_base(dataset_root), dataset, TrainConfig(steps=8, **{**CONFIG, "lr": 1e-4}), tmp_path)
 
 
+def test_a_decay_added_on_resume_gives_the_run_with_that_decay(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    decayed = {**CONFIG, "decay_step": 8, "decay_factor": 0.1}
+    train(_base(dataset_root), dataset, TrainConfig(steps=12, **decayed), tmp_path / "straight")
+    train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path / "extended")
+    train(_base(dataset_root), dataset, TrainConfig(steps=12, **decayed), tmp_path / "extended")
+    straight, extended = _weights(tmp_path / "straight" / "model"), _weights(tmp_path / "extended" / "model")
+    for name, value in straight.items():
+        torch.testing.assert_close(extended[name], value, rtol=0, atol=0, msg=name)
+    # A decay that would have changed steps already taken cannot be added.
+    with pytest.raises(ValueError, match="decay_step"):
+        train(_base(dataset_root), dataset, TrainConfig(steps=16, **{**decayed, "decay_step": 4}), tmp_path / "extended")
+
+
 def test_batches_depend_only_on_seed_and_index():
     full = list(StepBatchSampler(50, 8, seed=3, start=0, stop=20))
     tail = list(StepBatchSampler(50, 8, seed=3, start=13, stop=20))
