@@ -12,7 +12,7 @@
     python recipes/evaluate.py --report-only --out outputs/eval   # tables and plots again
 
 The paper's grid: 10 tasks x (healthy + J0..J6 at w in {0.3, 0.5, 0.7, 0.9}) x 10 episodes
-(2,900 per model); episode k of a cell starts from init state k (mod 50) with a seed derived
+(2,900 per model); episode k of a cell starts from init state --first-init-state + k (mod 50) with a seed derived
 from (--seed, task, condition, k). Suites: ``paper``; ``between`` (single joints at
 --between-levels); ``multi`` (every pair of --joints at --multi-level); ``onset`` (healthy
 until each --onset-steps step, then one joint at each --levels). Records go to
@@ -67,6 +67,10 @@ def parse_args() -> argparse.Namespace:
     add("--multi-level", type=float, default=0.5, help="weakness of both joints in the multi suite")
     add("--onset-steps", nargs="+", type=int, default=[60], help="env steps at which onset failures strike")
     add("--episodes", type=int, default=10, help="episodes per (task, condition) cell")
+    add(
+        "--first-init-state", type=int, default=0,
+        help="episode k starts from init state first + k (mod 50); 40 evaluates on states no recipe trains on",
+    )
     add("--max-episode-steps", type=int, default=MAX_EPISODE_STEPS)
     add("--seed", type=int, default=0)
     add = parser.add_argument_group("running").add_argument
@@ -116,7 +120,7 @@ def parse_options(options: list[str]) -> dict:
 
 def run(args: argparse.Namespace, agents: list, conditions: list) -> None:
     """Play what is missing, then print what was played and how fast."""
-    episodes = grid_episodes(conditions, args.tasks, args.episodes, args.seed)
+    episodes = grid_episodes(conditions, args.tasks, args.episodes, args.seed, args.first_init_state)
     video_cells = parse_video_cells(args.video_cells, args.tasks, conditions)
     print(f"{len(episodes)} episodes per model ({len(args.tasks)} tasks x {len(set(conditions))} conditions x "
           f"{args.episodes}), {len(agents)} model(s) on {args.backend}, {args.workers} {args.executor} worker(s); "

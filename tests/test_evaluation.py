@@ -223,6 +223,9 @@ def test_a_run_refuses_records_of_another_run(tiny_run, tmp_path):
     shutil.copytree(tiny_run[0], out)
     with pytest.raises(ValueError, match="seed"):
         run(out, tiny_run[1], seed=1)
+    held_out = grid_episodes(CONDITIONS, TASKS, EPISODES, first_init_state=40)
+    with pytest.raises(ValueError, match="first init state"):
+        evaluate(tiny_run[1], held_out, out, make_backend("inline", 1, out), MAX_STEPS, progress=False)
     episodes = grid_episodes(CONDITIONS, TASKS, EPISODES)
     with pytest.raises(ValueError, match="max_episode_steps"):
         evaluate(tiny_run[1], episodes, out, make_backend("inline", 1, out), MAX_STEPS + 1, progress=False)

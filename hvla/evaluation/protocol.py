@@ -101,25 +101,26 @@ def evaluate(
     """Play every (agent, episode) not yet recorded under ``out`` on ``env_backend``; one :class:`RunStats` per agent.
 
     Raises ValueError if ``out`` holds records of another run (another episode limit or env backend,
-    an agent name that meant something else, or the same episode with another seed).
+    an agent name that meant something else, or the same episode with another seed or init state).
     """
     names = [agent.name for agent in agents]
     if len(set(names)) != len(names):
         raise ValueError(f"agent names must be unique, got {names}")
     out.mkdir(parents=True, exist_ok=True)
     records = RecordsFile(out / RECORDS_FILE)
-    recorded_seeds = records.done_keys()
+    recorded = records.done_keys()
     missing = {}
     for agent in agents:
         missing[agent.name] = []
         for episode in episodes:
-            seed = recorded_seeds.get((agent.name, *episode.key))
-            if seed is None:
+            start = recorded.get((agent.name, *episode.key))
+            if start is None:
                 missing[agent.name].append(episode)
-            elif seed != episode.seed:
+            elif start != (episode.seed, episode.init_state_id):
                 raise ValueError(
-                    f"{records.path}: {agent.name} {episode.key} was recorded with seed {seed}, this run derives "
-                    f"{episode.seed} (another run seed): use another output directory"
+                    f"{records.path}: {agent.name} {episode.key} was recorded with (seed, init state) {start}, this run "
+                    f"plays {(episode.seed, episode.init_state_id)} (another run seed or first init state): "
+                    "use another output directory"
                 )
     settings = {"max_episode_steps": max_episode_steps, "env_backend": asdict(env_backend)}
     check_manifest(out, settings, {a.name: a.describe() for a in agents})

@@ -114,11 +114,12 @@ class RecordsFile:
         else:
             self._write(",".join(COLUMNS) + "\n")
 
-    def done_keys(self) -> dict[tuple[str, int, str, int], int]:
-        """The seed of every recorded episode, by (model, task, condition, episode)."""
+    def done_keys(self) -> dict[tuple[str, int, str, int], tuple[int, int]]:
+        """The (seed, init state) of every recorded episode, by (model, task, condition, episode)."""
         frame = read_records(self.path)
         keys = frame[list(KEY_COLUMNS)].itertuples(index=False, name=None)
-        return dict(zip(keys, frame["seed"].astype(int), strict=True))
+        starts = zip(frame["seed"].astype(int), frame["init_state"].astype(int), strict=True)
+        return dict(zip(keys, starts, strict=True))
 
     def append(self, records: list[EpisodeRecord]) -> None:
         buffer = io.StringIO()
