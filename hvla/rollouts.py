@@ -17,7 +17,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import InitTracker, TransformedEnv
 
-from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend
+from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise
 from hvla.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
@@ -44,7 +44,11 @@ def play(env: DegradedArmEnv | TransformedEnv, policy, start: EpisodeStart, max_
 
 @dataclass(frozen=True)
 class ExpertEpisodes:
-    """Episodes of the scripted expert (health-aware unless ``health_aware=False``)."""
+    """Episodes of the scripted expert (health-aware unless ``health_aware=False``).
+
+    A start with an ``execution_noise`` (``hvla.data.collection.EpisodeSpec``) is played with that
+    DART noise on the executed actions, seeded by the spec; the rollout's actions stay the expert's.
+    """
 
     health_aware: bool = True
     image_size: int = 128
@@ -52,9 +56,16 @@ class ExpertEpisodes:
     backend: EnvBackend = EnvBackend()
 
     def __call__(self):
-        env = self.backend.make_env(image_size=self.image_size, cameras=self.cameras)
+        noise = ExecutionNoise()
+        env = TransformedEnv(self.backend.make_env(image_size=self.image_size, cameras=self.cameras), noise)
         policy = ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
-        return lambda start: play(env, policy, start)
+
+        def run(start: EpisodeStart) -> TensorDictBase:
+            std = getattr(start, "execution_noise", 0.0)
+            noise.start_episode(std, start.seed if std > 0 else 0)
+            return play(env, policy, start)
+
+        return run
 
 
 @dataclass(frozen=True)

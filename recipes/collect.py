@@ -4,6 +4,7 @@
     python recipes/collect.py --plan grid --episodes-per-cell 20 --root outputs/data/grid
     python recipes/collect.py --plan random --episodes 2000 --max-joints 3
     python recipes/collect.py --plan healthy --episodes-per-task 50 --keep-only-successful
+    python recipes/collect.py --plan healthy --episodes-per-task 30 --execution-noise 0.3   # DART noise, expert labels
     python recipes/collect.py --policy checkpoints/base --plan healthy   # source = policy
     python recipes/collect.py --backend libero --plan healthy --root outputs/data/libero_healthy   # LIBERO-Spatial
 
@@ -14,6 +15,7 @@ health), ``healthy`` (N per task). Re-running the same command resumes: episodes
 """
 
 import argparse
+import dataclasses
 import signal
 import sys
 import time
@@ -21,19 +23,21 @@ from pathlib import Path
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import EpisodeWriter, RecordingConfig, Source
-from hvla.data.collection import collect, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.data.collection import EpisodeSpec, collect, grid_plan, healthy_plan, paper_plan, random_plan
 from hvla.envs import EnvBackend
 from hvla.rollouts import ExpertEpisodes, PolicyEpisodes
 
 
-def build_plan(args: argparse.Namespace):
+def build_plan(args: argparse.Namespace) -> list[EpisodeSpec]:
     if args.plan == "paper":
-        return paper_plan()
-    if args.plan == "grid":
-        return grid_plan(args.episodes_per_cell)
-    if args.plan == "random":
-        return random_plan(args.episodes, args.max_joints, seed=args.seed)
-    return healthy_plan(args.episodes_per_task)
+        plan = paper_plan()
+    elif args.plan == "grid":
+        plan = grid_plan(args.episodes_per_cell)
+    elif args.plan == "random":
+        plan = random_plan(args.episodes, args.max_joints, seed=args.seed)
+    else:
+        plan = healthy_plan(args.episodes_per_task)
+    return [dataclasses.replace(spec, execution_noise=args.execution_noise) for spec in plan]
 
 
 def main() -> None:
@@ -48,12 +52,18 @@ def main() -> None:
     parser.add_argument("--policy", type=Path, default=None, help="record a checkpoint's rollouts instead of the expert's")
     parser.add_argument("--health-blind", action="store_true", help="the expert ignores health when planning")
     parser.add_argument("--keep-only-successful", action="store_true")
+    parser.add_argument(
+        "--execution-noise", type=float, default=0.0,
+        help="expert only: DART noise std on the executed actions (action units); the recorded actions stay the expert's",
+    )
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--images", action="store_true", help="store PNG images instead of video")
     parser.add_argument("--workers", type=int, default=1)
     EnvBackend.add_arguments(parser)
     args = parser.parse_args()
     env_backend = EnvBackend.from_args(args)
+    if args.policy is not None and args.execution_noise:
+        parser.error("--execution-noise perturbs the scripted expert's execution; it does not apply to --policy")
     # A `kill` (SIGTERM) unwinds like Ctrl-C, so the writer still finalizes the dataset.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 

@@ -1,10 +1,15 @@
 """Collection plans and the resumable collector."""
 
+import json
+
 import numpy as np
 import pytest
+import torch
+from tensordict import TensorDict
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
-from hvla.data.collection import EpisodeSpec, collect, completed_specs, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.data.collection import LOG_NAME, EpisodeSpec, collect, completed_specs, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.envs import ExecutionNoise
 from hvla.health import health_from_weakness
 from hvla.rollouts import ExpertEpisodes
 
@@ -47,3 +52,43 @@ def test_collection_resumes_without_duplicates(tmp_path):
     assert episodes["task_id"].tolist() == [2, 8]
     assert episodes["degraded_joint"].tolist() == [-1, 0]
     assert episodes["success"].all()
+
+
+def test_execution_noise_perturbs_the_executed_action_only():
+    noise = ExecutionNoise(correlation=0.8)
+    noise.start_episode(0.3, seed=7)
+    action = torch.tensor([0.5, -0.2, 0.0, 0.1, 0.0, -0.9, 1.0])
+    executed = []
+    for _ in range(4000):
+        step = TensorDict(action=action.clone())
+        executed.append(noise.inv(step)["action"])
+        assert torch.equal(step["action"], action)  # the rollout keeps the policy's action
+    executed = torch.stack(executed)
+    assert (executed[:, 6] == 1.0).all() and executed.abs().max() <= 1.0  # gripper untouched, clipped
+    offsets = executed[:, 2] - action[2]  # an unclipped dim: the AR(1) noise itself
+    assert abs(offsets.std().item() - 0.3) < 0.03
+    lag_one = torch.corrcoef(torch.stack([offsets[:-1], offsets[1:]]))[0, 1].item()
+    assert abs(lag_one - 0.8) < 0.05
+    noise.start_episode(0.3, seed=7)
+    assert torch.equal(noise.inv(TensorDict(action=action.clone()))["action"], executed[0])
+    with pytest.raises(ValueError, match="std"):
+        noise.start_episode(-0.1, seed=0)
+
+
+def test_noisy_demonstrations_are_reproducible_and_keep_the_expert_labels(tmp_path):
+    clean = EpisodeSpec.make(3, 0, np.ones(7))
+    noisy = EpisodeSpec.make(3, 0, np.ones(7), execution_noise=0.3)
+    run = ExpertEpisodes(cameras=())()
+    clean_rollout, noisy_rollout, again = run(clean), run(noisy), run(noisy)
+    assert torch.equal(noisy_rollout["next", "observation", "state"], again["next", "observation", "state"])
+    # Same start, same first label; the noisy execution then leaves the clean path.
+    assert torch.equal(clean_rollout["action"][0], noisy_rollout["action"][0])
+    assert not torch.allclose(clean_rollout["next", "observation", "state"][:10], noisy_rollout["next", "observation", "state"][:10])
+    assert set(noisy_rollout["action"][:, 6].tolist()) <= {-1.0, 1.0}  # the expert's gripper commands
+    assert bool(noisy_rollout["next", "success"].any())
+    # A noisy episode is a spec of its own, and logs written before the field existed still read.
+    config = RecordingConfig(root=tmp_path / "data", image_size=(32, 32))
+    config.root.mkdir(parents=True)
+    (config.root / LOG_NAME).write_text(json.dumps({"spec": {"task_id": 3, "init_state_id": 0, "health": [1.0] * 7}, "episode": 0, "success": True}) + "\n")
+    assert completed_specs(config.root) == {clean}
+    assert noisy not in completed_specs(config.root)

@@ -8,6 +8,7 @@ policy checkpoint (source = policy), in worker processes that each own an env.
 """
 
 import json
+import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,15 +30,25 @@ LOG_NAME = "collection_log.jsonl"
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """One episode to record: where it starts and with which health."""
+    """One episode to record: where it starts, with which health, and how much DART noise the
+    expert's executed actions get (``hvla.envs.ExecutionNoise``; 0 = a clean demonstration)."""
 
     task_id: int
     init_state_id: int
     health: tuple[float, ...]
+    execution_noise: float = 0.0
 
     @classmethod
-    def make(cls, task_id: int, init_state_id: int, health: np.ndarray) -> "EpisodeSpec":
-        return cls(int(task_id), int(init_state_id) % INIT_STATES_PER_TASK, tuple(float(h) for h in validate_health(health)))
+    def make(cls, task_id: int, init_state_id: int, health: np.ndarray, execution_noise: float = 0.0) -> "EpisodeSpec":
+        return cls(
+            int(task_id), int(init_state_id) % INIT_STATES_PER_TASK, tuple(float(h) for h in validate_health(health)),
+            float(execution_noise),
+        )
+
+    @property
+    def seed(self) -> int:
+        """A seed that is a pure function of the spec (for the execution noise)."""
+        return zlib.crc32(json.dumps(asdict(self)).encode())
 
     def metadata(self, source: Source) -> EpisodeMetadata:
         """Dataset metadata: which joint is degraded (or healthy / several) and how much."""
@@ -53,10 +64,10 @@ class EpisodeSpec:
         )
 
 
-def healthy_plan(episodes_per_task: int, first_init_state: int = 0) -> list[EpisodeSpec]:
+def healthy_plan(episodes_per_task: int, first_init_state: int = 0, execution_noise: float = 0.0) -> list[EpisodeSpec]:
     """``episodes_per_task`` healthy episodes of every task."""
     return [
-        EpisodeSpec.make(task, first_init_state + k, np.ones(NUM_JOINTS))
+        EpisodeSpec.make(task, first_init_state + k, np.ones(NUM_JOINTS), execution_noise)
         for task in range(NUM_TASKS)
         for k in range(episodes_per_task)
     ]
@@ -122,7 +133,7 @@ def completed_specs(root: Path) -> set[EpisodeSpec]:
     for line in log.read_text().splitlines():
         if line.strip():
             entry = json.loads(line)["spec"]
-            done.add(EpisodeSpec(entry["task_id"], entry["init_state_id"], tuple(entry["health"])))
+            done.add(EpisodeSpec(**{**entry, "health": tuple(entry["health"])}))
     return done
 
 

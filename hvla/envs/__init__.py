@@ -2,6 +2,7 @@
 
 import gymnasium
 
+from hvla.envs.action_noise import ExecutionNoise
 from hvla.envs.arm_env import (
     ENV_BACKENDS,
     HEALTH_COMMAND_KEY,
@@ -36,6 +37,7 @@ __all__ = [
     "ArmSim",
     "DegradedArmEnv",
     "EnvBackend",
+    "ExecutionNoise",
     "FailureOnset",
     "FixedHealth",
     "HealthSampler",
