@@ -69,6 +69,10 @@ def main() -> None:
     parser.add_argument("--healthy-anchored", action="store_true", help="projector f(h) - f(1): healthy input = the base's")
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
     parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
+    parser.add_argument(
+        "--execute-steps", type=int, default=None,
+        help="evaluation: run this many actions of each chunk before re-planning (default: the whole chunk, as the paper)",
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
@@ -100,7 +104,10 @@ def main() -> None:
     # Held-out init states (the fine-tuning data starts from 0..24); a fresh evaluation for this model.
     out = args.output / "evaluation"
     shutil.rmtree(out, ignore_errors=True)
-    agents = [CheckpointAgent(base, "base"), CheckpointAgent(result.model_dir, "health-conditioned")]
+    agents = [
+        CheckpointAgent(base, "base", args.execute_steps),
+        CheckpointAgent(result.model_dir, "health-conditioned", args.execute_steps),
+    ]
     conditions = paper_conditions(args.eval_joints, PAPER_WEAKNESS_LEVELS)
     records = evaluate_grid(agents, conditions, out, episodes_per_cell=args.eval_episodes, workers=args.workers, first_init_state=30)
     models = [agent.name for agent in agents]

@@ -56,12 +56,16 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add = parser.add_argument_group("what to evaluate").add_argument
     add("--checkpoint", action="append", default=[], metavar="[NAME=]PATH", help="save_pretrained dir (repeatable)")
+    add(
+        "--execute-steps", type=int, default=None,
+        help="checkpoints run this many actions of each chunk before re-planning (default: the whole chunk, as the paper)",
+    )
     add("--expert", action="append", default=[], choices=["aware", "blind"], help="the scripted expert (repeatable)")
     add("--baseline", default=None, help="the model the tables compare to (default: the first given)")
     add = parser.add_argument_group("the grid").add_argument
     add("--suites", nargs="+", choices=SUITES, default=["paper"])
     add("--tasks", nargs="+", type=int, default=list(range(NUM_TASKS)))
-    add("--joints", nargs="+", type=int, default=list(range(NUM_JOINTS)))
+    add("--joints", nargs="*", type=int, default=list(range(NUM_JOINTS)), help="none: healthy only")
     add("--levels", nargs="+", type=float, default=list(PAPER_WEAKNESS_LEVELS), help="weakness levels of the tables")
     add("--between-levels", nargs="+", type=float, default=list(BETWEEN_LEVELS))
     add("--multi-level", type=float, default=0.5, help="weakness of both joints in the multi suite")
@@ -166,7 +170,7 @@ def report(args: argparse.Namespace, agents: list) -> None:
 
 def main() -> None:
     args = parse_args()
-    agents = [parse_checkpoint(c) for c in args.checkpoint] + [ExpertAgent(kind == "aware") for kind in args.expert]
+    agents = [parse_checkpoint(c, args.execute_steps) for c in args.checkpoint] + [ExpertAgent(kind == "aware") for kind in args.expert]
     if not args.report_only:
         if not agents:
             raise SystemExit("nothing to evaluate: give --checkpoint and/or --expert (or --report-only)")

@@ -65,6 +65,10 @@ def main() -> None:
         help="multiply the learning rate by 0.1 from this step on; a finished run can be extended with one",
     )
     parser.add_argument("--eval-episodes-per-task", type=int, default=5)
+    parser.add_argument(
+        "--execute-steps", type=int, default=None,
+        help="evaluation: run this many actions of each chunk before re-planning (default: the whole chunk, as the paper)",
+    )
     parser.add_argument("--export", type=Path, default=None, help="copy the trained model here")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
@@ -100,7 +104,7 @@ def main() -> None:
         out = args.output / "evaluation"
         shutil.rmtree(out, ignore_errors=True)
         records = evaluate_grid(
-            [CheckpointAgent(result.model_dir, "base")], [Condition()], out,
+            [CheckpointAgent(result.model_dir, "base", args.execute_steps)], [Condition()], out,
             episodes_per_cell=args.eval_episodes_per_task, workers=args.workers, first_init_state=HELD_OUT_INIT_STATE,
         )
         per_task = records.groupby("task")["success"].mean().mul(100).round(1)

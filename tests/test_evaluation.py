@@ -179,6 +179,18 @@ def test_tables_say_what_the_records_hold(tiny_run):
     assert (pooled["successes"], pooled["episodes"]) == recomputed("tiny", "J3-w0.5")
 
 
+def test_a_healthy_only_report_has_no_joint_heatmaps(tiny_run, tmp_path):
+    out, _ = tiny_run
+    records = read_records(out / RECORDS_FILE)
+    healthy = records[records["condition"] == "healthy"]
+    written = write_report(healthy, tmp_path, ["expert-aware", "tiny"], levels=[0.5], joints=[])
+    plots = {path.name for path in written if path.suffix == ".png"}
+    assert plots == {
+        "task_condition_expert-aware.png", "task_condition_tiny.png", "difference_tiny_minus_expert-aware_task_condition.png"
+    }
+    assert "| Healthy |" in (tmp_path / "tables" / "comparison.md").read_text()
+
+
 def test_report_draws_heatmaps_and_films_the_chosen_cells(tiny_run):
     out, _ = tiny_run
     written = write_report(read_records(out / RECORDS_FILE), out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])

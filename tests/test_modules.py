@@ -623,3 +623,23 @@ def test_chunked_policy_runs_chunks_open_loop_and_replans_at_reset():
     # Episode 1: steps 0-7 from call 1, steps 8-9 from call 2; the reset at step 10 re-queries.
     assert emitted[:10] == [100, 101, 102, 103, 104, 105, 106, 107, 200, 201]
     assert emitted[10:20] == [300, 301, 302, 303, 304, 305, 306, 307, 400, 401]
+
+
+def test_chunked_policy_can_replan_before_the_chunk_ends():
+    from hvla.envs import DegradedArmEnv
+    from hvla.modules import ChunkedPolicy
+
+    module = TensorDictModule(_CountingChunkPolicy(), in_keys=[("observation", "state")], out_keys=[ACTION_CHUNK_KEY])
+    env = TransformedEnv(DegradedArmEnv(task_id=2, cameras=(), seed=0, max_episode_steps=10), InitTracker())
+    policy = ChunkedPolicy(module, execute_steps=3)
+    td, emitted = env.reset(), []
+    for _ in range(7):
+        td = policy(td)
+        emitted.append(td["action"][0].item())
+        td = env.step_and_maybe_reset(td)[1]
+    assert emitted == [100, 101, 102, 200, 201, 202, 300]
+    with pytest.raises(ValueError, match="exceeds"):
+        ChunkedPolicy(module, execute_steps=9)(env.reset())
+    env.close()
+    with pytest.raises(ValueError, match="execute_steps"):
+        ChunkedPolicy(module, execute_steps=0)

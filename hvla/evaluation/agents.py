@@ -63,10 +63,14 @@ class ExpertAgent:
 
 @dataclass(frozen=True)
 class CheckpointAgent:
-    """A ``HealthConditionedVLA.save_pretrained`` directory; its config is read (and checked) at once."""
+    """A ``HealthConditionedVLA.save_pretrained`` directory; its config is read (and checked) at once.
+
+    ``execute_steps`` actions of each chunk run before the next query (default: the whole chunk).
+    """
 
     checkpoint: Path
     name: str = ""
+    execute_steps: int | None = None
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
     render_every: int = field(init=False, compare=False)
@@ -83,16 +87,19 @@ class CheckpointAgent:
         object.__setattr__(self, "checkpoint", checkpoint)
         object.__setattr__(self, "name", self.name or checkpoint.name)
         object.__setattr__(self, "image_size", config.backbone.image_size)
-        object.__setattr__(self, "render_every", config.head.chunk_size)
+        if self.execute_steps is not None and not 1 <= self.execute_steps <= config.head.chunk_size:
+            raise ValueError(f"checkpoint {self.checkpoint}: execute_steps must lie in 1..{config.head.chunk_size}, got {self.execute_steps}")
+        object.__setattr__(self, "render_every", self.execute_steps or config.head.chunk_size)
 
     def describe(self) -> str:
-        return f"checkpoint {self.checkpoint}"
+        replanning = f", re-planning every {self.execute_steps} steps" if self.execute_steps else ""
+        return f"checkpoint {self.checkpoint}{replanning}"
 
     def build(self, env: EnvBase) -> TensorDictModuleBase:
-        return ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
+        return ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval(), execute_steps=self.execute_steps)
 
 
-def parse_checkpoint(argument: str) -> CheckpointAgent:
+def parse_checkpoint(argument: str, execute_steps: int | None = None) -> CheckpointAgent:
     """``NAME=PATH`` or ``PATH`` (named after its directory), as given to ``--checkpoint``."""
     name, sep, path = argument.partition("=")
-    return CheckpointAgent(Path(path), name) if sep else CheckpointAgent(Path(argument))
+    return CheckpointAgent(Path(path), name, execute_steps) if sep else CheckpointAgent(Path(argument), execute_steps=execute_steps)

@@ -189,16 +189,18 @@ def write_report(
         model: (joint_weakness_matrix(records, model), task_condition_matrix(records, model, conditions))
         for model in models
     }
+    has_single_joint_cells = all(by_joint.size for by_joint, _ in matrices.values())  # not in a healthy-only run
     for model, (by_joint, by_task) in matrices.items():
         title = f"{model}: success"
-        written.append(plot_heatmap(by_joint, title, plots / f"joint_weakness_{model}.png", xlabel="weakness w"))
+        if has_single_joint_cells:
+            written.append(plot_heatmap(by_joint, title, plots / f"joint_weakness_{model}.png", xlabel="weakness w"))
         written.append(plot_heatmap(by_task, title, plots / f"task_condition_{model}.png"))
     baseline_joint, baseline_task = matrices[models[0]]
     for model in models[1:]:
         by_joint, by_task = matrices[model]
         stem, title = plots / f"difference_{model}_minus_{models[0]}", f"{model} minus {models[0]}"
-        difference = by_joint - baseline_joint
-        written.append(plot_heatmap(difference, title, Path(f"{stem}_joint_weakness.png"), True, "weakness w"))
+        if has_single_joint_cells:
+            written.append(plot_heatmap(by_joint - baseline_joint, title, Path(f"{stem}_joint_weakness.png"), True, "weakness w"))
         written.append(plot_heatmap(by_task - baseline_task, title, Path(f"{stem}_task_condition.png"), True))
     return written
 

@@ -18,8 +18,9 @@ class ChunkedPolicy(TensorDictModuleBase):
     """Wraps a chunk-predicting policy into a per-step one.
 
     Queries ``policy`` for rows whose episode just started (``init_key``, written by TorchRL's
-    ``InitTracker``) or whose chunk is used up, and writes the next action of each row's chunk
-    to ``action_key``.
+    ``InitTracker``) or that have executed ``execute_steps`` actions of their chunk (default: the
+    whole chunk, as the paper), and writes the next action of each row's chunk to ``action_key``.
+    A shorter ``execute_steps`` re-plans more often: more closed-loop, more policy calls.
     """
 
     def __init__(
@@ -28,9 +29,13 @@ class ChunkedPolicy(TensorDictModuleBase):
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
         action_key: NestedKey = ACTION_KEY,
         init_key: NestedKey = "is_init",
+        execute_steps: int | None = None,
     ) -> None:
         super().__init__()
+        if execute_steps is not None and execute_steps < 1:
+            raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
         self.policy = policy
+        self.execute_steps = execute_steps
         self.chunk_key, self.action_key, self.init_key = chunk_key, action_key, init_key
         self.in_keys = [*policy.in_keys, init_key]
         self.out_keys = [action_key]
@@ -46,9 +51,11 @@ class ChunkedPolicy(TensorDictModuleBase):
         if self._chunk is None or self._chunk.shape[: len(batch)] != batch:
             replan = torch.ones(batch, dtype=torch.bool)
         else:
-            replan = replan | (self._next >= self._chunk.shape[len(batch)])
+            replan = replan | (self._next >= self._steps_per_chunk())
         if replan.any():
             chunk = self._query(tensordict, replan)
+            if self.execute_steps is not None and self.execute_steps > chunk.shape[len(batch)]:
+                raise ValueError(f"execute_steps {self.execute_steps} exceeds the policy's chunk of {chunk.shape[len(batch)]}")
             if self._chunk is None or self._chunk.shape != chunk.shape:
                 self._chunk, self._next = chunk.clone(), torch.zeros(batch, dtype=torch.long)
             else:
@@ -58,6 +65,9 @@ class ChunkedPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, self._chunk.gather(len(batch), index).squeeze(len(batch)))
         self._next = self._next + 1
         return tensordict
+
+    def _steps_per_chunk(self) -> int:
+        return self.execute_steps or self._chunk.shape[self._next.dim()]
 
     @torch.no_grad()
     def _query(self, tensordict: TensorDictBase, replan: torch.Tensor) -> torch.Tensor:
