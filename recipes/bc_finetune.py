@@ -4,6 +4,7 @@
     python recipes/bc_finetune.py --data DATASET --base CHECKPOINT --output outputs/finetune_x
     python recipes/bc_finetune.py --config paper        # the paper's optimiser settings (15K steps)
     python recipes/bc_finetune.py --trainable health_projector action_queries action_head
+    python recipes/bc_finetune.py --execution-noise 0.3   # record the data with DART noise as well
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
 one with ``recipes/pretrain.py``'s defaults if it is missing), (2) records the fine-tuning data
@@ -26,7 +27,7 @@ import torch
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import open_training_dataset
-from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy_plan
+from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy_plan, with_execution_noise
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
@@ -36,16 +37,21 @@ from hvla.training import TrainConfig, train
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 
 
-def finetune_plan(episodes_per_cell: int, healthy_per_task: int) -> list[EpisodeSpec]:
-    """Every task x joint x paper level (init states 0..), plus healthy episodes (init states 20..)."""
-    return grid_plan(episodes_per_cell) + healthy_plan(healthy_per_task, first_init_state=20)
+def finetune_plan(episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0) -> list[EpisodeSpec]:
+    """Every task x joint x paper level (init states 0..), plus healthy episodes (init states 20..);
+    with ``execution_noise``, each of them once more with that DART noise."""
+    clean = grid_plan(episodes_per_cell) + healthy_plan(healthy_per_task, first_init_state=20)
+    if execution_noise == 0:
+        return clean
+    return clean + with_execution_noise(clean, execution_noise)
 
 
-def default_data_root(episodes_per_cell: int, healthy_per_task: int) -> Path:
-    """Where the recorded fine-tuning data is cached: one directory per plan size."""
-    if (episodes_per_cell, healthy_per_task) == (1, 5):
-        return Path("outputs/data/finetune")
-    return Path(f"outputs/data/finetune_{episodes_per_cell}per_cell_{healthy_per_task}healthy")
+def default_data_root(episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0) -> Path:
+    """Where the recorded fine-tuning data is cached: one directory per plan."""
+    name = "finetune"
+    if (episodes_per_cell, healthy_per_task) != (1, 5):
+        name += f"_{episodes_per_cell}per_cell_{healthy_per_task}healthy"
+    return Path("outputs/data") / (f"{name}_dart{execution_noise:g}" if execution_noise else name)
 
 
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
@@ -62,9 +68,14 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=None, help="fine-tuning dataset (default: record one)")
     parser.add_argument("--episodes-per-cell", type=int, default=1, help="when recording: per task x joint x level")
     parser.add_argument("--healthy-per-task", type=int, default=5, help="when recording: healthy episodes per task")
+    parser.add_argument(
+        "--execution-noise", type=float, default=0.0,
+        help="when recording: every episode once more with this DART noise std (labels stay the expert's)",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/finetune"))
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the config's)")
     parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
     parser.add_argument("--healthy-anchored", action="store_true", help="projector f(h) - f(1): healthy input = the base's")
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
@@ -86,8 +97,8 @@ def main() -> None:
         print(f"no base checkpoint at {base}: pretraining one (recipes/pretrain.py)")
         subprocess.run([sys.executable, str(Path(__file__).with_name("pretrain.py")), "--export", str(base)], check=True)
     data = args.data or ensure_dataset(
-        default_data_root(args.episodes_per_cell, args.healthy_per_task),
-        finetune_plan(args.episodes_per_cell, args.healthy_per_task),
+        default_data_root(args.episodes_per_cell, args.healthy_per_task, args.execution_noise),
+        finetune_plan(args.episodes_per_cell, args.healthy_per_task, args.execution_noise),
         ExpertEpisodes(),
         workers=args.workers,
     )
@@ -98,6 +109,8 @@ def main() -> None:
     train_config = TrainConfig.paper() if args.config == "paper" else TrainConfig(steps=600, lr=1e-3, warmup_steps=50)
     if args.steps is not None:
         train_config.steps = args.steps
+    if args.lr is not None:
+        train_config.lr = args.lr
     result = train(policy, dataset, train_config, args.output, trainable=args.trainable, logger_type=args.logger)
     print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}), final loss {result.final_loss:.4f}")
 

@@ -15,7 +15,6 @@ health), ``healthy`` (N per task). Re-running the same command resumes: episodes
 """
 
 import argparse
-import dataclasses
 import signal
 import sys
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import EpisodeWriter, RecordingConfig, Source
-from hvla.data.collection import EpisodeSpec, collect, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.data.collection import EpisodeSpec, collect, grid_plan, healthy_plan, paper_plan, random_plan, with_execution_noise
 from hvla.envs import EnvBackend
 from hvla.rollouts import ExpertEpisodes, PolicyEpisodes
 
@@ -37,7 +36,7 @@ def build_plan(args: argparse.Namespace) -> list[EpisodeSpec]:
         plan = random_plan(args.episodes, args.max_joints, seed=args.seed)
     else:
         plan = healthy_plan(args.episodes_per_task)
-    return [dataclasses.replace(spec, execution_noise=args.execution_noise) for spec in plan]
+    return with_execution_noise(plan, args.execution_noise)
 
 
 def main() -> None:

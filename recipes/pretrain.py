@@ -23,7 +23,7 @@ import torch
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import load_quantile_stats, open_training_dataset
-from hvla.data.collection import ensure_dataset, healthy_plan
+from hvla.data.collection import ensure_dataset, healthy_plan, with_execution_noise
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
 from hvla.evaluation import CheckpointAgent, Condition, evaluate_grid
 from hvla.rollouts import ExpertEpisodes
@@ -41,7 +41,7 @@ def record_healthy_dataset(clean_per_task: int, noisy_per_task: int, noise: floa
     plan = healthy_plan(clean_per_task)
     name = f"healthy_{clean_per_task}"
     if noisy_per_task > 0:
-        plan += healthy_plan(noisy_per_task, execution_noise=noise)
+        plan += with_execution_noise(healthy_plan(noisy_per_task), noise)
         name += f"_dart_{noisy_per_task}x{noise:g}"
     return ensure_dataset(Path("outputs/data") / name, plan, ExpertEpisodes(), workers=workers)
 

@@ -8,7 +8,17 @@ import torch
 from tensordict import TensorDict
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
-from hvla.data.collection import LOG_NAME, EpisodeSpec, collect, completed_specs, grid_plan, healthy_plan, paper_plan, random_plan
+from hvla.data.collection import (
+    LOG_NAME,
+    EpisodeSpec,
+    collect,
+    completed_specs,
+    grid_plan,
+    healthy_plan,
+    paper_plan,
+    random_plan,
+    with_execution_noise,
+)
 from hvla.envs import ExecutionNoise
 from hvla.health import health_from_weakness
 from hvla.rollouts import ExpertEpisodes
@@ -25,6 +35,11 @@ def test_plan_sizes_and_contents():
     counts = {int((np.asarray(spec.health) < 1).sum()) for spec in multi}
     assert counts == {1, 2, 3}
     assert random_plan(20, seed=4) == random_plan(20, seed=4)
+    noisy = with_execution_noise(healthy_plan(2), 0.3)
+    assert {spec.execution_noise for spec in noisy} == {0.3} and len(set(healthy_plan(2) + noisy)) == 40
+    assert len({spec.seed for spec in healthy_plan(2) + noisy}) == 40  # every episode its own noise
+    with pytest.raises(ValueError, match="std"):
+        with_execution_noise(healthy_plan(1), 1.5)
 
 
 def test_spec_metadata_codes():

@@ -7,6 +7,7 @@ specs found there. Episodes come from the scripted expert (health-aware by defau
 policy checkpoint (source = policy), in worker processes that each own an env.
 """
 
+import dataclasses
 import json
 import zlib
 from collections.abc import Callable, Iterable
@@ -64,13 +65,20 @@ class EpisodeSpec:
         )
 
 
-def healthy_plan(episodes_per_task: int, first_init_state: int = 0, execution_noise: float = 0.0) -> list[EpisodeSpec]:
+def healthy_plan(episodes_per_task: int, first_init_state: int = 0) -> list[EpisodeSpec]:
     """``episodes_per_task`` healthy episodes of every task."""
     return [
-        EpisodeSpec.make(task, first_init_state + k, np.ones(NUM_JOINTS), execution_noise)
+        EpisodeSpec.make(task, first_init_state + k, np.ones(NUM_JOINTS))
         for task in range(NUM_TASKS)
         for k in range(episodes_per_task)
     ]
+
+
+def with_execution_noise(specs: Iterable[EpisodeSpec], std: float) -> list[EpisodeSpec]:
+    """The same episodes played with DART noise of ``std`` on the executed actions."""
+    if not 0.0 <= std <= 1.0:
+        raise ValueError(f"execution noise std must lie in [0, 1] action units, got {std}")
+    return [dataclasses.replace(spec, execution_noise=float(std)) for spec in specs]
 
 
 def grid_plan(
