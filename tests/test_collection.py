@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
 from hvla.data.collection import (
@@ -19,9 +20,10 @@ from hvla.data.collection import (
     random_plan,
     with_execution_noise,
 )
-from hvla.envs import ExecutionNoise
+from hvla.envs import DegradedArmEnv, ExecutionNoise
+from hvla.expert import ExpertPolicy
 from hvla.health import health_from_weakness
-from hvla.rollouts import ExpertEpisodes
+from hvla.rollouts import ExpertEpisodes, play
 
 
 def test_plan_sizes_and_contents():
@@ -99,7 +101,6 @@ def test_noisy_demonstrations_are_reproducible_and_keep_the_expert_labels(tmp_pa
     # Same start, same first label; the noisy execution then leaves the clean path.
     assert torch.equal(clean_rollout["action"][0], noisy_rollout["action"][0])
     assert not torch.allclose(clean_rollout["next", "observation", "state"][:10], noisy_rollout["next", "observation", "state"][:10])
-    assert set(noisy_rollout["action"][:, 6].tolist()) <= {-1.0, 1.0}  # the expert's gripper commands
     assert bool(noisy_rollout["next", "success"].any())
     # A noisy episode is a spec of its own, and logs written before the field existed still read.
     config = RecordingConfig(root=tmp_path / "data", image_size=(32, 32))
@@ -107,3 +108,21 @@ def test_noisy_demonstrations_are_reproducible_and_keep_the_expert_labels(tmp_pa
     (config.root / LOG_NAME).write_text(json.dumps({"spec": {"task_id": 3, "init_state_id": 0, "health": [1.0] * 7}, "episode": 0, "success": True}) + "\n")
     assert completed_specs(config.root) == {clean}
     assert noisy not in completed_specs(config.root)
+
+
+def test_a_noisy_episode_records_the_experts_actions_and_executes_the_noisy_ones():
+    spec = EpisodeSpec.make(3, 0, np.ones(7), execution_noise=0.3)
+    noise = ExecutionNoise()
+    env = TransformedEnv(DegradedArmEnv(cameras=()), noise)
+    executed, base_step = [], env.base_env._step
+    env.base_env._step = lambda td: (executed.append(td["action"].clone()), base_step(td))[1]
+    noise.start_episode(spec.execution_noise, spec.seed)
+    rollout = play(env, ExpertPolicy(env), spec)
+    env.close()
+    executed = torch.stack(executed)
+    recorded = rollout["action"]
+    assert len(executed) == len(recorded) and not torch.allclose(executed[:, :6], recorded[:, :6])
+    # Replaying the same noise over the recorded actions gives exactly what the simulation ran.
+    replay = ExecutionNoise()
+    replay.start_episode(spec.execution_noise, spec.seed)
+    assert torch.equal(torch.stack([replay.inv(TensorDict(action=a))["action"] for a in recorded]), executed)

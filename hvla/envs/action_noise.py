@@ -37,7 +37,7 @@ class ExecutionNoise(Transform):
         self._noise: torch.Tensor | None = None
 
     def start_episode(self, std: float, seed: int) -> None:
-        if not 0.0 <= std <= 1.0 or math.isnan(std):
+        if not 0.0 <= std <= 1.0:  # also refuses NaN
             raise ValueError(f"execution noise std must lie in [0, 1] action units, got {std}")
         self.std = std
         self._generator.manual_seed(seed)
