@@ -56,14 +56,18 @@ class ExpertEpisodes:
     backend: EnvBackend = EnvBackend()
 
     def __call__(self):
+        env = self.backend.make_env(image_size=self.image_size, cameras=self.cameras)
+        # Clean episodes step the env itself: a TransformedEnv costs ~0.4-0.6 ms per step here.
         noise = ExecutionNoise()
-        env = TransformedEnv(self.backend.make_env(image_size=self.image_size, cameras=self.cameras), noise)
+        noisy_env = TransformedEnv(env, noise)
         policy = ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
 
         def run(start: EpisodeStart) -> TensorDictBase:
             std = getattr(start, "execution_noise", 0.0)
-            noise.start_episode(std, start.seed if std > 0 else 0)
-            return play(env, policy, start)
+            if std == 0:
+                return play(env, policy, start)
+            noise.start_episode(std, start.seed)
+            return play(noisy_env, policy, start)
 
         return run
 
