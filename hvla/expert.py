@@ -67,6 +67,14 @@ class ExpertConfig:
     torque_margin: float = 0.5
     ik_tolerance: float = 0.006
     joint_path_points: int = 3
+    #: A waypoint also counts as reached once the TCP has come less than ``stall_progress`` (m)
+    #: closer to it over the last ``stall_window`` steps: a weak joint that cannot get there
+    #: moves on soon instead of waiting out ``max_steps``. Waiting is a pause that a policy
+    #: reading one frame cannot imitate (the frames repeat, the labels do not); None disables it.
+    stall_window: int | None = 4
+    stall_progress: float = 0.0005
+    #: Steps at a waypoint before the stall rule applies (a weak arm starts slowly).
+    stall_after: int = 12
 
 
 def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -95,6 +103,7 @@ class ScriptedExpert:
         self._index = 0
         self._steps_here = 0
         self._held = 0
+        self._distances: list[float] = []
         self.plan: GraspCandidate | None = None
         self.plan_feasible = False
 
@@ -122,7 +131,7 @@ class ScriptedExpert:
                 break
         if self.plan is None:
             _, self._waypoints, self.plan = fallback
-        self._index, self._steps_here, self._held = 0, 0, 0
+        self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
 
     def _candidates(self) -> list[GraspCandidate]:
         c = self.config
@@ -278,12 +287,19 @@ class ScriptedExpert:
 
     def _advance(self, distance: float, waypoint: Waypoint) -> None:
         self._steps_here += 1
-        arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps
+        self._distances.append(distance)
+        arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps or self._stalled()
         if arrived:
             self._held += 1
         if arrived and self._held > waypoint.hold_steps:
             self._index += 1
-            self._steps_here, self._held = 0, 0
+            self._steps_here, self._held, self._distances = 0, 0, []
+
+    def _stalled(self) -> bool:
+        window = self.config.stall_window
+        if window is None or len(self._distances) <= max(window, self.config.stall_after):
+            return False
+        return self._distances[-window - 1] - self._distances[-1] < self.config.stall_progress
 
 
 class ExpertPolicy(TensorDictModuleBase):

@@ -38,3 +38,29 @@ def test_expert_policy_replans_after_every_reset():
     rollout = env.rollout(220, ExpertPolicy(env), break_when_any_done=False)
     assert int(rollout["next", "success"].sum()) >= 3  # three episodes solved back to back
     env.close()
+
+
+def idle_steps_before_grasp(config: ExpertConfig) -> tuple[int, bool]:
+    """Steps the TCP stands still (< 0.5 mm) with the gripper open, and whether the episode succeeds."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 30, health_from_weakness(1, 0.3))  # a weak shoulder sags below the grasp point
+    expert = ScriptedExpert(sim, config)
+    expert.reset()
+    idle, previous = 0, sim.data.site_xpos[sim.tcp_site].copy()
+    for _ in range(220):
+        action = expert.act()
+        if not sim.step(action) or sim.success():
+            break
+        position = sim.data.site_xpos[sim.tcp_site].copy()
+        if action[6] < 0 and np.linalg.norm(position - previous) < 0.0005:
+            idle += 1
+        previous = position
+    return idle, sim.success()
+
+
+def test_expert_moves_on_when_a_weak_joint_stalls_it():
+    idle, success = idle_steps_before_grasp(ExpertConfig())
+    idle_waiting, success_waiting = idle_steps_before_grasp(ExpertConfig(stall_window=None))
+    assert success and success_waiting
+    assert idle_waiting >= 15  # without the stall rule it waits out the grasp waypoint's limit
+    assert idle <= ExpertConfig().stall_window + 1
