@@ -64,3 +64,25 @@ def test_expert_moves_on_when_a_weak_joint_stalls_it():
     assert success and success_waiting
     assert idle_waiting >= 15  # without the stall rule it waits out the grasp waypoint's limit
     assert idle <= ExpertConfig().stall_window + 1
+
+
+def actions_of_episode(task_id: int, init_state_id: int, health: np.ndarray, config: ExpertConfig) -> np.ndarray:
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(task_id, init_state_id, health)
+    expert = ScriptedExpert(sim, config)
+    expert.reset()
+    actions = []
+    for _ in range(220):
+        actions.append(expert.act())
+        if not sim.step(actions[-1]) or sim.success():
+            break
+    return np.stack(actions)
+
+
+@pytest.mark.parametrize("task_id", range(10))
+def test_stall_rule_leaves_healthy_demonstrations_unchanged(task_id):
+    """The base is trained on healthy demonstrations recorded before the rule existed."""
+    init_state_id = 40 + task_id % 10
+    with_rule = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig())
+    without = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig(stall_window=None))
+    np.testing.assert_array_equal(with_rule, without)
