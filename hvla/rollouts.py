@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import InitTracker, TransformedEnv
 
+from hvla.data.features import SOURCE_KEY, Source
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise
 from hvla.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import CAMERAS
@@ -85,6 +86,35 @@ class PolicyEpisodes:
         env = TransformedEnv(self.backend.make_env(image_size=self.image_size), InitTracker())
         policy = ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
         return lambda start: play(env, policy, start)
+
+
+@dataclass(frozen=True)
+class PolicyFirstEpisodes:
+    """The checkpoint plays each episode; where it fails, the expert's episode of the same start
+    replaces it (the rollout says which at ``SOURCE_KEY``).
+
+    Fine-tuning data made this way demonstrates a change of behaviour only where the policy
+    needs one and shows the policy's own behaviour where that already succeeds, so fitting it
+    does not trade working cells for the expert's different way of solving them.
+    """
+
+    checkpoint: Path
+    health_aware: bool = True
+    image_size: int = 128
+    backend: EnvBackend = EnvBackend()
+
+    def __call__(self):
+        play_policy = PolicyEpisodes(self.checkpoint, self.image_size, self.backend)()
+        play_expert = ExpertEpisodes(self.health_aware, self.image_size, backend=self.backend)()
+
+        def run(start: EpisodeStart) -> TensorDictBase:
+            rollout, source = play_policy(start), Source.POLICY
+            if not rollout["next", "success"].any():
+                rollout, source = play_expert(start), Source.SCRIPTED
+            rollout.set(SOURCE_KEY, torch.full(rollout.batch_size, int(source)))
+            return rollout
+
+        return run
 
 
 # -- running many episodes -------------------------------------------------------------------

@@ -5,12 +5,14 @@
     python recipes/bc_finetune.py --config paper        # the paper's optimiser settings (15K steps)
     python recipes/bc_finetune.py --trainable health_projector action_queries action_head
     python recipes/bc_finetune.py --execution-noise 0.3   # record the data with DART noise as well
+    python recipes/bc_finetune.py --policy-first --trainable health_projector --healthy-anchored
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
 one with ``recipes/pretrain.py``'s defaults if it is missing), (2) records the fine-tuning data
 with the health-aware expert if ``outputs/data/finetune`` is missing (cached for the next run;
 other ``--episodes-per-cell`` / ``--healthy-per-task`` sizes get their own directory):
-every joint x paper weakness level x task plus healthy episodes, successful ones only,
+every joint x paper weakness level x task plus healthy episodes, successful ones only
+(``--policy-first``: the base plays each one and the expert demonstrates only where it fails),
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
 queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
 and (4) evaluates base vs health-conditioned on held-out init states (healthy + ``--eval-joints`` x
@@ -19,6 +21,7 @@ the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``
 
 import argparse
 import shutil
+import zlib
 import subprocess
 import sys
 from pathlib import Path
@@ -31,7 +34,7 @@ from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
-from hvla.rollouts import ExpertEpisodes
+from hvla.rollouts import ExpertEpisodes, PolicyFirstEpisodes
 from hvla.training import TrainConfig, train
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
@@ -46,12 +49,28 @@ def finetune_plan(episodes_per_cell: int, healthy_per_task: int, execution_noise
     return clean + with_execution_noise(clean, execution_noise)
 
 
-def default_data_root(episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0) -> Path:
-    """Where the recorded fine-tuning data is cached: one directory per plan."""
+def default_data_root(
+    episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0, policy_first: Path | None = None
+) -> Path:
+    """Where the recorded fine-tuning data is cached: one directory per plan (and per base, for
+    policy-first data, named after a checksum of its weights)."""
     name = "finetune"
     if (episodes_per_cell, healthy_per_task) != (1, 5):
         name += f"_{episodes_per_cell}per_cell_{healthy_per_task}healthy"
-    return Path("outputs/data") / (f"{name}_dart{execution_noise:g}" if execution_noise else name)
+    if execution_noise:
+        name += f"_dart{execution_noise:g}"
+    if policy_first is not None:
+        name += f"_policy_first_{weights_checksum(policy_first):08x}"
+    return Path("outputs/data") / name
+
+
+def weights_checksum(checkpoint: Path) -> int:
+    """CRC32 of a checkpoint's files: recorded policy rollouts belong to exactly these weights."""
+    checksum = 0
+    for path in sorted(checkpoint.iterdir()):
+        if path.is_file():
+            checksum = zlib.crc32(path.read_bytes(), checksum)
+    return checksum
 
 
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
@@ -72,6 +91,10 @@ def main() -> None:
         "--execution-noise", type=float, default=0.0,
         help="when recording: every episode once more with this DART noise std (labels stay the expert's)",
     )
+    parser.add_argument(
+        "--policy-first", action="store_true",
+        help="when recording: the base plays each episode and the expert demonstrates only those it fails",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/finetune"))
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--steps", type=int, default=None)
@@ -88,6 +111,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
     args = parser.parse_args()
+    if args.policy_first and args.execution_noise:
+        parser.error("--execution-noise perturbs the scripted expert; --policy-first records the base's own episodes")
     torch.set_num_threads(args.threads)
 
     base = args.base or SHIPPED_BASE
@@ -97,9 +122,9 @@ def main() -> None:
         print(f"no base checkpoint at {base}: pretraining one (recipes/pretrain.py)")
         subprocess.run([sys.executable, str(Path(__file__).with_name("pretrain.py")), "--export", str(base)], check=True)
     data = args.data or ensure_dataset(
-        default_data_root(args.episodes_per_cell, args.healthy_per_task, args.execution_noise),
+        default_data_root(args.episodes_per_cell, args.healthy_per_task, args.execution_noise, base if args.policy_first else None),
         finetune_plan(args.episodes_per_cell, args.healthy_per_task, args.execution_noise),
-        ExpertEpisodes(),
+        PolicyFirstEpisodes(base) if args.policy_first else ExpertEpisodes(),
         workers=args.workers,
     )
     dataset = open_training_dataset(data)

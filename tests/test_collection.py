@@ -1,6 +1,7 @@
 """Collection plans and the resumable collector."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
+from hvla.data.features import SOURCE_KEY
 from hvla.data.collection import (
     LOG_NAME,
     EpisodeSpec,
@@ -23,7 +25,9 @@ from hvla.data.collection import (
 from hvla.envs import DegradedArmEnv, ExecutionNoise
 from hvla.expert import ExpertPolicy
 from hvla.health import health_from_weakness
-from hvla.rollouts import ExpertEpisodes, play
+from hvla.rollouts import ExpertEpisodes, PolicyEpisodes, PolicyFirstEpisodes, play
+
+SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 
 
 def test_plan_sizes_and_contents():
@@ -126,3 +130,19 @@ def test_a_noisy_episode_records_the_experts_actions_and_executes_the_noisy_ones
     replay = ExecutionNoise()
     replay.start_episode(spec.execution_noise, spec.seed)
     assert torch.equal(torch.stack([replay.inv(TensorDict(action=a))["action"] for a in recorded]), executed)
+
+
+def test_policy_first_keeps_the_policys_successes_and_the_experts_rescues(tmp_path):
+    solved = EpisodeSpec.make(0, 40, np.ones(7))  # the shipped base solves it
+    hovered = EpisodeSpec.make(0, 30, health_from_weakness(1, 0.3))  # its weak shoulder defeats the base, not the expert
+    run = PolicyFirstEpisodes(SHIPPED_BASE)()
+    kept, rescued = run(solved), run(hovered)
+    assert torch.equal(kept["action"], PolicyEpisodes(SHIPPED_BASE)()(solved)["action"])
+    assert (kept[SOURCE_KEY] == Source.POLICY).all()
+    assert torch.equal(rescued["action"], ExpertEpisodes()()(hovered)["action"])
+    assert (rescued[SOURCE_KEY] == Source.SCRIPTED).all() and bool(rescued["next", "success"].any())
+    # Recorded under each episode's own source, not the collection's default.
+    config = RecordingConfig(root=tmp_path / "data")
+    with EpisodeWriter(config) as writer:
+        collect([solved, hovered], writer, PolicyFirstEpisodes(SHIPPED_BASE), Source.SCRIPTED)
+    assert read_episode_metadata(config.root)["source"].tolist() == ["policy", "scripted"]

@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from hvla.data.configuration import RecordingConfig
-from hvla.data.features import HEALTHY, SEVERAL_JOINTS, EpisodeMetadata, Source
+from hvla.data.features import HEALTHY, SEVERAL_JOINTS, SOURCE_KEY, EpisodeMetadata, Source
 from hvla.data.writer import EpisodeWriter
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS
@@ -152,14 +152,19 @@ def collect(
     source: Source,
     workers: int = 1,
 ) -> dict[str, int]:
-    """Play and record every spec not yet in the log; returns counts of saved / discarded / skipped / successful."""
+    """Play and record every spec not yet in the log; returns counts of saved / discarded / skipped / successful.
+
+    Episodes are recorded as ``source`` unless their rollout carries its own at ``SOURCE_KEY``
+    (``hvla.rollouts.PolicyFirstEpisodes`` mixes policy and expert episodes).
+    """
     done = completed_specs(writer.config.root)
     todo = [spec for spec in specs if spec not in done]
     counts = {"saved": 0, "discarded": 0, "skipped": len(specs) - len(todo), "successful": 0}
     log = writer.config.root / LOG_NAME
     progress = tqdm(total=len(todo), desc="collecting", unit="episode")
     for spec, rollout in run_parallel(todo, factory, workers):
-        index = writer.add_episode(rollout, spec.metadata(source))
+        episode_source = Source(int(rollout[SOURCE_KEY][0])) if SOURCE_KEY in rollout.keys() else source
+        index = writer.add_episode(rollout, spec.metadata(episode_source))
         success = bool(rollout["next", "success"].any())
         counts["saved" if index is not None else "discarded"] += 1
         counts["successful"] += success

@@ -62,6 +62,10 @@ class Source(IntEnum):
     POLICY = 2
 
 
+#: A rollout may say who produced it (``Source`` codes, one per step); recording keeps that.
+SOURCE_KEY: NestedKey = "episode_source"
+
+
 @dataclass(frozen=True)
 class EpisodeMetadata:
     """What the caller knows about an episode before it runs (success is read from the steps).
