@@ -16,16 +16,18 @@ every joint x paper weakness level x task plus healthy episodes, successful ones
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
 queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
 and (4) evaluates base vs health-conditioned on held-out init states (healthy + ``--eval-joints`` x
-the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``).
+the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``;
+the frozen base's episodes are played once per base and kept in ``outputs/eval/bc_finetune``).
 """
 
 import argparse
 import shutil
-import zlib
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
+import pandas as pd
 import torch
 
 import hvla  # noqa: F401  (headless rendering)
@@ -71,6 +73,13 @@ def weights_checksum(checkpoint: Path) -> int:
         if path.is_file():
             checksum = zlib.crc32(path.read_bytes(), checksum)
     return checksum
+
+
+def base_evaluation_dir(base: Path, execute_steps: int | None) -> Path:
+    """Where the frozen base's evaluation episodes are kept: every fine-tuning run of the same
+    weights (and the same re-planning) compares against the same episodes, played once."""
+    name = f"base_{weights_checksum(base):08x}" + (f"_execute{execute_steps}" if execute_steps else "")
+    return Path("outputs/eval/bc_finetune") / name
 
 
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
@@ -139,19 +148,24 @@ def main() -> None:
     result = train(policy, dataset, train_config, args.output, trainable=args.trainable, logger_type=args.logger)
     print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}), final loss {result.final_loss:.4f}")
 
-    # Held-out init states (the fine-tuning data starts from 0..24); a fresh evaluation for this model.
+    # Held-out init states (the fine-tuning data starts from 0..24); a fresh evaluation for this
+    # model, and the frozen base's episodes from its cache (played once per base and grid).
     out = args.output / "evaluation"
     shutil.rmtree(out, ignore_errors=True)
-    agents = [
-        CheckpointAgent(base, "base", args.execute_steps),
-        CheckpointAgent(result.model_dir, "health-conditioned", args.execute_steps),
-    ]
-    conditions = paper_conditions(args.eval_joints, PAPER_WEAKNESS_LEVELS)
-    records = evaluate_grid(agents, conditions, out, episodes_per_cell=args.eval_episodes, workers=args.workers, first_init_state=30)
-    models = [agent.name for agent in agents]
+    grid = dict(
+        conditions=paper_conditions(args.eval_joints, PAPER_WEAKNESS_LEVELS),
+        episodes_per_cell=args.eval_episodes, workers=args.workers, first_init_state=30,
+    )
+    ours = evaluate_grid([CheckpointAgent(result.model_dir, "health-conditioned", args.execute_steps)], out=out, **grid)
+    base_dir = base_evaluation_dir(base, args.execute_steps)
+    base_records = evaluate_grid([CheckpointAgent(base, "base", args.execute_steps)], out=base_dir, **grid)
+    played_here = ours[["task", "condition", "episode"]]
+    base_records = base_records[base_records["model"] == "base"].merge(played_here)
+    records = pd.concat([base_records, ours], ignore_index=True)
+    models = ["base", "health-conditioned"]
     write_report(records, out, models, PAPER_WEAKNESS_LEVELS, args.eval_joints)
     print(f"\nsuccess (%), {args.eval_episodes} episode(s) per task and condition, held-out init states "
-          f"(tables, heatmaps: {out}):")
+          f"(tables, heatmaps: {out}; the base's episodes: {base_dir}):")
     print(to_markdown(comparison_table(records, models, PAPER_WEAKNESS_LEVELS, args.eval_joints)))
 
 
