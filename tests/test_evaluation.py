@@ -2,6 +2,8 @@
 
 import importlib.util
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import av
@@ -228,6 +230,33 @@ def test_rerun_skips_recorded_episodes_and_repairs_a_torn_row(tiny_run, tmp_path
     assert [(s.episodes, s.skipped) for s in stats] == [(0, 8), (3, 5)]
     pd.testing.assert_frame_equal(outcomes(out), before)  # replayed rows equal the lost ones
     assert path.read_text().count("\n") == len(lines)
+
+
+#: Two of these at once evaluate the expert into the same directory (argv[1]) on the tiny grid.
+EXPERT_RUN = f"""
+import sys
+from pathlib import Path
+from hvla.evaluation import Condition, ExpertAgent, evaluate, grid_episodes, make_backend
+out = Path(sys.argv[1])
+episodes = grid_episodes([Condition(), Condition.single(3, 0.5)], {TASKS}, {EPISODES})
+backend = make_backend("inline", 1, out / "submitit")
+stats = evaluate([ExpertAgent(health_aware=True)], episodes, out, backend, {MAX_STEPS}, progress=False)
+print("played", stats[0].episodes)
+"""
+
+
+def test_runs_into_one_directory_take_turns(tiny_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out)
+    before = outcomes(out)
+    path = out / RECORDS_FILE
+    header, *rows = path.read_text().splitlines(keepends=True)
+    expert_rows = [row for row in rows if row.startswith("expert-aware,")]
+    path.write_text(header + "".join(row for row in rows if row not in expert_rows[-3:]))  # three episodes missing
+    runs = [subprocess.Popen([sys.executable, "-c", EXPERT_RUN, str(out)], stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    played = [int(run.communicate()[0].split()[-1]) for run in runs]
+    assert sorted(played) == [0, 3]  # the missing episodes played once, by whichever run came first
+    pd.testing.assert_frame_equal(outcomes(out), before)
 
 
 def test_a_run_refuses_records_of_another_run(tiny_run, tmp_path):

@@ -20,7 +20,7 @@ from hvla.evaluation.agents import Agent
 from hvla.evaluation.backends import Backend, make_backend, run_jobs
 from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
 from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
-from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest, read_records
+from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest, exclusive_run, read_records
 from hvla.evaluation.runner import EvalJob, run_job
 from hvla.evaluation.stats import cell_summary
 from hvla.evaluation.tables import (
@@ -100,51 +100,52 @@ def evaluate(
 ) -> list[RunStats]:
     """Play every (agent, episode) not yet recorded under ``out`` on ``env_backend``; one :class:`RunStats` per agent.
 
+    Runs into the same ``out`` take turns (the second plays what the first left missing).
     Raises ValueError if ``out`` holds records of another run (another episode limit or env backend,
     an agent name that meant something else, or the same episode with another seed or init state).
     """
     names = [agent.name for agent in agents]
     if len(set(names)) != len(names):
         raise ValueError(f"agent names must be unique, got {names}")
-    out.mkdir(parents=True, exist_ok=True)
-    records = RecordsFile(out / RECORDS_FILE)
-    recorded = records.done_keys()
-    missing = {}
-    for agent in agents:
-        missing[agent.name] = []
-        for episode in episodes:
-            start = recorded.get((agent.name, *episode.key))
-            if start is None:
-                missing[agent.name].append(episode)
-            elif start != (episode.seed, episode.init_state_id):
-                raise ValueError(
-                    f"{records.path}: {agent.name} {episode.key} was recorded with (seed, init state) {start}, this run "
-                    f"plays {(episode.seed, episode.init_state_id)} (another run seed or first init state): "
-                    "use another output directory"
-                )
-    settings = {"max_episode_steps": max_episode_steps, "env_backend": asdict(env_backend)}
-    check_manifest(out, settings, {a.name: a.describe() for a in agents})
-    stats = []
-    for agent in agents:
-        todo = missing[agent.name]
-        jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells, env_backend)
-        bar = tqdm(total=len(todo), desc=agent.name, unit="episode", disable=not progress or not todo)
-        played = successes = steps = 0
-        cpu = 0.0
-        start = time.perf_counter()
-        for _, results in run_jobs(backend, run_job, jobs):
-            records.append(results)
-            played += len(results)
-            successes += sum(r.success for r in results)
-            steps += sum(r.steps for r in results)
-            cpu += sum(r.cpu_time_s for r in results)
-            bar.update(len(results))
-            rate = steps / (time.perf_counter() - start)
-            bar.set_postfix(success=f"{successes / played:.0%}", steps_per_s=f"{rate:.0f}")
-        bar.close()
-        wall = time.perf_counter() - start
-        stats.append(RunStats(agent.name, played, len(episodes) - len(todo), successes, steps, wall, cpu))
-    return stats
+    with exclusive_run(out):
+        records = RecordsFile(out / RECORDS_FILE)
+        recorded = records.done_keys()
+        missing = {}
+        for agent in agents:
+            missing[agent.name] = []
+            for episode in episodes:
+                start = recorded.get((agent.name, *episode.key))
+                if start is None:
+                    missing[agent.name].append(episode)
+                elif start != (episode.seed, episode.init_state_id):
+                    raise ValueError(
+                        f"{records.path}: {agent.name} {episode.key} was recorded with (seed, init state) {start}, this run "
+                        f"plays {(episode.seed, episode.init_state_id)} (another run seed or first init state): "
+                        "use another output directory"
+                    )
+        settings = {"max_episode_steps": max_episode_steps, "env_backend": asdict(env_backend)}
+        check_manifest(out, settings, {a.name: a.describe() for a in agents})
+        stats = []
+        for agent in agents:
+            todo = missing[agent.name]
+            jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells, env_backend)
+            bar = tqdm(total=len(todo), desc=agent.name, unit="episode", disable=not progress or not todo)
+            played = successes = steps = 0
+            cpu = 0.0
+            start = time.perf_counter()
+            for _, results in run_jobs(backend, run_job, jobs):
+                records.append(results)
+                played += len(results)
+                successes += sum(r.success for r in results)
+                steps += sum(r.steps for r in results)
+                cpu += sum(r.cpu_time_s for r in results)
+                bar.update(len(results))
+                rate = steps / (time.perf_counter() - start)
+                bar.set_postfix(success=f"{successes / played:.0%}", steps_per_s=f"{rate:.0f}")
+            bar.close()
+            wall = time.perf_counter() - start
+            stats.append(RunStats(agent.name, played, len(episodes) - len(todo), successes, steps, wall, cpu))
+        return stats
 
 
 def _write_table(table: Table, directory: Path, stem: str) -> list[Path]:

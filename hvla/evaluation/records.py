@@ -9,9 +9,13 @@ record keeps its seed, so a resumed or extended run cannot silently mix incompat
 """
 
 import csv
+import fcntl
 import io
 import json
 import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -22,6 +26,7 @@ from hvla.evaluation.grid import EvalEpisode
 
 RECORDS_FILE = "episodes.csv"
 MANIFEST_FILE = "run.json"
+LOCK_FILE = ".lock"
 
 
 @dataclass(frozen=True)
@@ -158,3 +163,17 @@ def check_manifest(directory: Path, settings: dict[str, Any], models: dict[str, 
     temp = path.with_name(f".{path.name}.tmp")
     temp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(temp, path)
+
+
+@contextmanager
+def exclusive_run(directory: Path) -> Iterator[None]:
+    """Hold ``directory``'s lock for a run: runs into the same directory take turns, since two at
+    once would both play the missing episodes and record them twice. Released if the holder dies."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / LOCK_FILE, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"{directory}: another run is recording there; waiting for it to finish", file=sys.stderr)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
