@@ -51,6 +51,10 @@ class TrainConfig:
     decay_step: int | None = None
     decay_factor: float = 0.1
     grad_clip: float | None = 1.0
+    #: Clip normalised action targets to [-1, 1] (BOUNDS_Q99). Off for fine-tuning a frozen head's
+    #: statistics on degraded data: compensating a weak joint takes larger commands than the
+    #: healthy data that made those statistics ever used, and a clipped target cannot teach them.
+    clip_action_targets: bool = True
     seed: int = 0
     num_workers: int = 2
     log_every: int = 20
@@ -138,7 +142,7 @@ def train(
     progress = tqdm(total=config.steps, initial=step, desc="training", unit="step")
     running, micro_done = 0.0, 0
     for batch in batches:
-        batch = add_bc_targets(batch_to_tensordict(batch), policy)
+        batch = add_bc_targets(batch_to_tensordict(batch), policy, config.clip_action_targets)
         loss = loss_module(batch)["loss_bc"]
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
@@ -233,11 +237,12 @@ def _resume(output_dir, policy, optimizer, scheduler, config, history) -> tuple[
         return 0, None
     state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
     free = ["steps", "num_workers"]
-    saved_schedule = TrainConfig(**state["config"])
-    if all(saved_schedule.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
+    saved_config = TrainConfig(**state["config"])
+    if all(saved_config.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
         # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.
         free += ["warmup_steps", "decay_step", "decay_factor"]
-    check_same_settings(output_dir, state["config"], dataclasses.asdict(config), free=free)
+    saved = dataclasses.asdict(saved_config)  # settings added since the checkpoint take their defaults
+    check_same_settings(output_dir, saved, dataclasses.asdict(config), free=free)
     load_policy_weights(policy, checkpoint)
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])

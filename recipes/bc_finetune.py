@@ -36,6 +36,7 @@ from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
+from hvla.objectives import out_of_range_targets
 from hvla.rollouts import ExpertEpisodes, PolicyFirstEpisodes
 from hvla.training import TrainConfig, train
 
@@ -109,6 +110,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the config's)")
     parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
+    parser.add_argument(
+        "--unclipped-targets", action="store_true",
+        help="keep action targets beyond the base's q01/q99 beyond [-1, 1] (a weak joint needs larger commands)",
+    )
     parser.add_argument("--healthy-anchored", action="store_true", help="projector f(h) - f(1): healthy input = the base's")
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
     parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
@@ -139,12 +144,16 @@ def main() -> None:
     dataset = open_training_dataset(data)
     policy = HealthConditionedVLA.from_base(base, healthy_anchored=args.healthy_anchored)
     check_fits(policy, dataset)
+    outside = out_of_range_targets(policy, dataset)
+    print("frames with actions outside the base's q01/q99, by degraded joint (-1: healthy; clipped as targets"
+          f" unless --unclipped-targets): {', '.join(f'{joint}: {share:.0%}' for joint, share in outside.items())}")
     # The frozen head keeps the normalisation statistics it was trained with (from_base copies them).
     train_config = TrainConfig.paper() if args.config == "paper" else TrainConfig(steps=600, lr=1e-3, warmup_steps=50)
     if args.steps is not None:
         train_config.steps = args.steps
     if args.lr is not None:
         train_config.lr = args.lr
+    train_config.clip_action_targets = not args.unclipped_targets
     result = train(policy, dataset, train_config, args.output, trainable=args.trainable, logger_type=args.logger)
     print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}), final loss {result.final_loss:.4f}")
 

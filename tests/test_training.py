@@ -18,7 +18,7 @@ from hvla.modules import (
     HealthConditionedVLA,
     HealthVLAConfig,
 )
-from hvla.objectives import add_bc_targets, chunk_bc_loss
+from hvla.objectives import add_bc_targets, chunk_bc_loss, out_of_range_targets
 from hvla.rollouts import ExpertEpisodes
 from hvla.training import StepBatchSampler, TrainConfig, train
 
@@ -75,6 +75,20 @@ def test_gripper_convention_round_trips(dataset_root):
     assert normalized[:, 6].tolist() == [-1.0, 1.0]  # -1 open / +1 close, unnormalised end to end
     restored = policy.stage("unnormalize_action")(normalized)
     torch.testing.assert_close(restored[:, 6], action[:, 6])
+
+
+def test_unclipped_targets_keep_actions_beyond_the_statistics(dataset_root):
+    policy = _base(dataset_root)
+    action = torch.tensor([[0.0, 0.0, 0.0, 5.0, -5.0, 0.0, 1.0]])  # rotations far beyond any demonstration
+    clipped, unclipped = policy.normalize_action(action), policy.normalize_action(action, clip=False)
+    assert clipped[0, 3:5].tolist() == [1.0, -1.0] and unclipped[0, 3] > 1 and unclipped[0, 4] < -1
+    torch.testing.assert_close(policy.stage("unnormalize_action")(unclipped), action)
+    dataset = open_training_dataset(dataset_root)
+    own = out_of_range_targets(policy, dataset)
+    assert own.index.tolist() == [-1] and 0 < own[-1] < 0.2  # q01/q99: a few percent outside per dim
+    rotations_elsewhere = ([-1, -1, -1, 10, 10, 10, -1], [1, 1, 1, 11, 11, 11, 1])  # no demonstrated rotation in range
+    policy.stage("unnormalize_action").set_statistics(*rotations_elsewhere, "action")
+    assert out_of_range_targets(policy, dataset)[-1] == 1.0
 
 
 def test_training_lowers_the_loss(dataset_root, tmp_path):

@@ -1,7 +1,7 @@
 """BOUNDS_Q99 normalisation of proprio state and actions, stored as model buffers.
 
-Normalise: y = clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1); dims with q01 == q99 map
-to 0. Unnormalise (the inverse on [-1, 1], as upstream: not clipped, so the env or a transform
+Normalise: y = clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1) (the clip can be lifted for
+training targets beyond the statistics' range); dims with q01 == q99 map to 0. Unnormalise (the inverse on [-1, 1], as upstream: not clipped, so the env or a transform
 owns action limits): x = (y + 1) / 2 * (q99 - q01 + 1e-8) + q01. Dims listed as unnormalised
 pass through both ways; for actions that is the gripper, so the env convention (-1 open,
 +1 close) holds end to end, in the dataset, the normalised chunk and the executed action.
@@ -54,9 +54,11 @@ class BoundsQ99Normalizer(nn.Module):
         self.q01.copy_(low)
         self.q99.copy_(high)
 
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+    def normalize(self, x: torch.Tensor, clip: bool = True) -> torch.Tensor:
         span = self.q99 - self.q01
-        y = (2 * (x - self.q01) / (span + _EPS) - 1).clamp(-1, 1)
+        y = 2 * (x - self.q01) / (span + _EPS) - 1
+        if clip:
+            y = y.clamp(-1, 1)
         y = torch.where(span == 0, torch.zeros_like(y), y)
         return torch.where(self.normalized_dims, y, x)
 

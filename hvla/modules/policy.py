@@ -138,9 +138,10 @@ class HealthConditionedVLA(TensorDictSequential):
             for key, name in ((STATE_STATS_KEY, "normalize_state"), (ACTION_STATS_KEY, "unnormalize_action"))
         }
 
-    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        """Env-unit actions [..., 7] -> the normalised space of NORMALIZED_CHUNK_KEY (BC targets)."""
-        return self.stage("unnormalize_action").normalize(action)
+    def normalize_action(self, action: torch.Tensor, clip: bool = True) -> torch.Tensor:
+        """Env-unit actions [..., 7] -> the normalised space of NORMALIZED_CHUNK_KEY (BC targets);
+        ``clip=False`` keeps actions beyond the statistics' q01/q99 beyond [-1, 1]."""
+        return self.stage("unnormalize_action").normalize(action, clip)
 
     # -- fine-tuning ------------------------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:

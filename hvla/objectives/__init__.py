@@ -1,5 +1,5 @@
 """Training objectives: L1 chunk behaviour cloning."""
 
-from hvla.objectives.bc import add_bc_targets, chunk_bc_loss
+from hvla.objectives.bc import add_bc_targets, chunk_bc_loss, out_of_range_targets
 
-__all__ = ["add_bc_targets", "chunk_bc_loss"]
+__all__ = ["add_bc_targets", "chunk_bc_loss", "out_of_range_targets"]
