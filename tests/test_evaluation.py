@@ -238,7 +238,7 @@ import sys
 from pathlib import Path
 from hvla.evaluation import Condition, ExpertAgent, evaluate, grid_episodes, make_backend
 out = Path(sys.argv[1])
-episodes = grid_episodes([Condition(), Condition.single(3, 0.5)], {TASKS}, {EPISODES})
+episodes = grid_episodes({list(CONDITIONS)!r}, {TASKS}, {EPISODES})
 backend = make_backend("inline", 1, out / "submitit")
 stats = evaluate([ExpertAgent(health_aware=True)], episodes, out, backend, {MAX_STEPS}, progress=False)
 print("played", stats[0].episodes)

@@ -82,7 +82,7 @@ def actions_of_episode(task_id: int, init_state_id: int, health: np.ndarray, con
 @pytest.mark.parametrize("task_id", range(10))
 def test_stall_rule_leaves_healthy_demonstrations_unchanged(task_id):
     """The base is trained on healthy demonstrations recorded before the rule existed."""
-    init_state_id = 40 + task_id % 10
+    init_state_id = 40 + task_id
     with_rule = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig())
     without = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig(stall_window=None))
     np.testing.assert_array_equal(with_rule, without)

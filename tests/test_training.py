@@ -20,7 +20,7 @@ from hvla.modules import (
 )
 from hvla.objectives import add_bc_targets, chunk_bc_loss, out_of_range_targets
 from hvla.rollouts import ExpertEpisodes
-from hvla.training import StepBatchSampler, TrainConfig, train
+from hvla.training import TRAINER_STATE, StepBatchSampler, TrainConfig, train
 
 IMAGE = 32
 TINY = HealthVLAConfig(
@@ -130,6 +130,18 @@ def test_resume_with_other_settings_is_refused(dataset_root, tmp_path):
     train(_base(dataset_root), dataset, TrainConfig(steps=4, **CONFIG), tmp_path)
     with pytest.raises(ValueError, match="lr"):
         train(_base(dataset_root), dataset, TrainConfig(steps=8, **{**CONFIG, "lr": 1e-4}), tmp_path)
+
+
+def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    train(_base(dataset_root), dataset, TrainConfig(steps=4, **CONFIG), tmp_path)
+    for state_path in (tmp_path / "checkpoints").glob(f"*/{TRAINER_STATE}"):
+        state = torch.load(state_path, weights_only=False)
+        del state["config"]["clip_action_targets"]  # written before the setting existed
+        torch.save(state, state_path)
+    with pytest.raises(ValueError, match="clip_action_targets"):
+        train(_base(dataset_root), dataset, TrainConfig(steps=8, clip_action_targets=False, **CONFIG), tmp_path)
+    assert train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path).steps == 8
 
 
 def test_a_decay_added_on_resume_gives_the_run_with_that_decay(dataset_root, tmp_path):

@@ -87,6 +87,26 @@ def make_jobs(
     ]
 
 
+def unrecorded_episodes(
+    records: RecordsFile, models: Sequence[str], episodes: Sequence[EvalEpisode]
+) -> dict[str, list[EvalEpisode]]:
+    """Each model's episodes not yet in ``records``; raises ValueError on one recorded from another start."""
+    recorded = records.done_keys()
+    missing = {model: [] for model in models}
+    for model in models:
+        for episode in episodes:
+            start = recorded.get((model, *episode.key))
+            if start is None:
+                missing[model].append(episode)
+            elif start != (episode.seed, episode.init_state_id):
+                raise ValueError(
+                    f"{records.path}: {model} {episode.key} was recorded with (seed, init state) {start}, this run "
+                    f"plays {(episode.seed, episode.init_state_id)} (another run seed or first init state): "
+                    "use another output directory"
+                )
+    return missing
+
+
 def evaluate(
     agents: Sequence[Agent],
     episodes: Sequence[EvalEpisode],
@@ -109,20 +129,7 @@ def evaluate(
         raise ValueError(f"agent names must be unique, got {names}")
     with exclusive_run(out):
         records = RecordsFile(out / RECORDS_FILE)
-        recorded = records.done_keys()
-        missing = {}
-        for agent in agents:
-            missing[agent.name] = []
-            for episode in episodes:
-                start = recorded.get((agent.name, *episode.key))
-                if start is None:
-                    missing[agent.name].append(episode)
-                elif start != (episode.seed, episode.init_state_id):
-                    raise ValueError(
-                        f"{records.path}: {agent.name} {episode.key} was recorded with (seed, init state) {start}, this run "
-                        f"plays {(episode.seed, episode.init_state_id)} (another run seed or first init state): "
-                        "use another output directory"
-                    )
+        missing = unrecorded_episodes(records, names, episodes)
         settings = {"max_episode_steps": max_episode_steps, "env_backend": asdict(env_backend)}
         check_manifest(out, settings, {a.name: a.describe() for a in agents})
         stats = []

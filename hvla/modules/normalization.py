@@ -1,10 +1,11 @@
 """BOUNDS_Q99 normalisation of proprio state and actions, stored as model buffers.
 
 Normalise: y = clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1) (the clip can be lifted for
-training targets beyond the statistics' range); dims with q01 == q99 map to 0. Unnormalise (the inverse on [-1, 1], as upstream: not clipped, so the env or a transform
-owns action limits): x = (y + 1) / 2 * (q99 - q01 + 1e-8) + q01. Dims listed as unnormalised
-pass through both ways; for actions that is the gripper, so the env convention (-1 open,
-+1 close) holds end to end, in the dataset, the normalised chunk and the executed action.
+training targets beyond the statistics' range); dims with q01 == q99 map to 0. Unnormalise
+(the inverse on [-1, 1], as upstream: not clipped, so the env or a transform owns action
+limits): x = (y + 1) / 2 * (q99 - q01 + 1e-8) + q01. Dims listed as unnormalised pass through
+both ways; for actions that is the gripper, so the env convention (-1 open, +1 close) holds end
+to end, in the dataset, the normalised chunk and the executed action.
 
 torchrl's ``ActionScaling`` is a plain affine map; it has neither the clip, the degenerate-dim
 rule nor the pass-through mask, and its statistics would not travel with the model.

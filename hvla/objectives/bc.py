@@ -35,4 +35,3 @@ def out_of_range_targets(policy: HealthConditionedVLA, dataset: LeRobotDataset) 
     frames = dataset.hf_dataset.select_columns([ACTION_KEY, META_DEGRADED_JOINT]).with_format("torch")[:]
     outside = (policy.normalize_action(frames[ACTION_KEY], clip=False).abs() > 1).any(-1)
     return pd.Series(outside.numpy()).groupby(frames[META_DEGRADED_JOINT].numpy()).mean().rename("outside q01/q99")
-
