@@ -13,14 +13,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker, TransformedEnv
 
 from hvla.data.features import SOURCE_KEY, Source
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise
 from hvla.expert import ExpertConfig, ExpertPolicy
-from hvla.keys import CAMERAS
+from hvla.keys import ACTION_KEY, CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
 
 
@@ -115,6 +117,78 @@ class PolicyFirstEpisodes:
             return rollout
 
         return run
+
+
+#: In an expert-labelled rollout: the action the env executed (``action`` holds the expert's label).
+EXECUTED_ACTION_KEY = "executed_action"
+EXPERT_ACTION_KEY = "expert_action"
+
+
+@dataclass(frozen=True)
+class ExpertLabelledEpisodes:
+    """DAgger data: the checkpoint drives and the scripted expert labels every frame.
+
+    The episode runs chunk by chunk (the policy's 8 steps); each chunk is executed from the
+    policy or, with probability ``expert_share`` (DAgger's beta, drawn per chunk from the start's
+    seed), from the expert, which keeps the episode near the expert's plan, where its labels
+    make sense. Every frame's ``action`` is the expert's (the executed one stays at
+    ``EXECUTED_ACTION_KEY``), so fitting the data teaches corrections from the states the policy
+    itself reaches, which plain demonstrations never show.
+    """
+
+    checkpoint: Path
+    expert_share: float = 0.5
+    health_aware: bool = True
+    image_size: int = 128
+    backend: EnvBackend = EnvBackend()
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.expert_share <= 1.0:
+            raise ValueError(f"expert_share is a probability, got {self.expert_share}")
+
+    def __call__(self):
+        torch.set_num_threads(1)
+        env = TransformedEnv(self.backend.make_env(image_size=self.image_size), InitTracker())
+        model = HealthConditionedVLA.from_pretrained(self.checkpoint).eval()
+        driver = _LabelledDriver(
+            ChunkedPolicy(model), ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware)),
+            model.config.head.chunk_size, self.expert_share,
+        )
+
+        def run(start: EpisodeStart) -> TensorDictBase:
+            driver.rng = np.random.default_rng(start.seed)
+            rollout = play(env, driver, start)
+            executed = rollout[ACTION_KEY]
+            rollout.set(ACTION_KEY, rollout[EXPERT_ACTION_KEY])
+            rollout.set(EXECUTED_ACTION_KEY, executed)
+            rollout.set(SOURCE_KEY, torch.full(rollout.batch_size, int(Source.EXPERT_LABELLED)))
+            return rollout.exclude(EXPERT_ACTION_KEY)
+
+        return run
+
+
+class _LabelledDriver(TensorDictModuleBase):
+    """Per step: the expert's action (its label) and the policy's; executes one of them per chunk."""
+
+    in_keys: list = []
+    out_keys: list = [ACTION_KEY, EXPERT_ACTION_KEY]
+
+    def __init__(self, policy: ChunkedPolicy, expert: ExpertPolicy, chunk_size: int, expert_share: float) -> None:
+        super().__init__()
+        self.policy, self.expert = policy, expert
+        self.chunk_size, self.expert_share = chunk_size, expert_share
+        self.rng = np.random.default_rng(0)
+        self._expert_drives = False
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Both advance every step: the expert its waypoints, the policy its chunk.
+        label = self.expert(tensordict).get(ACTION_KEY).clone()
+        executed = self.policy(tensordict).get(ACTION_KEY)
+        if self.expert.env.elapsed_steps % self.chunk_size == 0:
+            self._expert_drives = bool(self.rng.random() < self.expert_share)
+        tensordict.set(EXPERT_ACTION_KEY, label)
+        tensordict.set(ACTION_KEY, label.clone() if self._expert_drives else executed)
+        return tensordict
 
 
 # -- running many episodes -------------------------------------------------------------------

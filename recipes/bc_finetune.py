@@ -6,6 +6,8 @@
     python recipes/bc_finetune.py --trainable health_projector action_queries action_head
     python recipes/bc_finetune.py --execution-noise 0.3   # record the data with DART noise as well
     python recipes/bc_finetune.py --policy-first --trainable health_projector --healthy-anchored
+    python recipes/bc_finetune.py --dagger-rounds 1 --trainable health_projector --healthy-anchored
+    python recipes/bc_finetune.py --health-residual --trainable health_projector health_residual --healthy-anchored --unclipped-targets
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
 one with ``recipes/pretrain.py``'s defaults if it is missing), (2) records the fine-tuning data
@@ -15,6 +17,8 @@ every joint x paper weakness level x task plus healthy episodes, successful ones
 (``--policy-first``: the base plays each one and the expert demonstrates only where it fails),
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
 queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
+(``--dagger-rounds N``: N times, the last model drives the same plan with the expert labelling
+every frame, and a fresh projector trains on all data so far, in ``<output>/dagger_round_<i>``)
 and (4) evaluates base vs health-conditioned on held-out init states (healthy + ``--eval-joints`` x
 the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``;
 the frozen base's episodes are played once per base and kept in ``outputs/eval/bc_finetune``).
@@ -29,6 +33,7 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from torch.utils.data import ConcatDataset
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.data import open_training_dataset
@@ -37,8 +42,8 @@ from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.objectives import out_of_range_targets
-from hvla.rollouts import ExpertEpisodes, PolicyFirstEpisodes
-from hvla.training import TrainConfig, train
+from hvla.rollouts import ExpertEpisodes, ExpertLabelledEpisodes, PolicyFirstEpisodes
+from hvla.training import TrainConfig, TrainResult, train
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 
@@ -83,12 +88,34 @@ def base_evaluation_dir(base: Path, execute_steps: int | None) -> Path:
     return Path("outputs/eval/bc_finetune") / name
 
 
+def expert_labelled_data_root(data: Path, driver: Path, expert_share: float) -> Path:
+    """Where the DAgger rollouts of ``driver`` over ``data``'s plan are cached (one per driver's weights)."""
+    return Path("outputs/data") / f"{data.name}_dagger{expert_share:g}_{weights_checksum(driver):08x}"
+
+
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
     """The base must read what the dataset holds: a clear error instead of a shape failure mid-training."""
     size = model.config.backbone.image_size
     stored = dataset.meta.features["observation.images.agentview"]["shape"][0]
     if stored != size:
         raise ValueError(f"the base checkpoint reads {size}x{size} images, the dataset holds {stored}x{stored}")
+
+
+def report_action_range(base: HealthConditionedVLA, dataset, name: str) -> None:
+    outside = out_of_range_targets(base, dataset)
+    print(f"{name}: frames with actions outside the base's q01/q99, by degraded joint (-1: healthy; clipped as targets"
+          f" unless --unclipped-targets): {', '.join(f'{joint}: {share:.0%}' for joint, share in outside.items())}")
+
+
+def fine_tune(base: Path, datasets: list, config: TrainConfig, output: Path, args: argparse.Namespace) -> TrainResult:
+    """A fresh health-conditioned copy of ``base`` trained on ``datasets`` (resumes in ``output``)."""
+    policy = HealthConditionedVLA.from_base(base, healthy_anchored=args.healthy_anchored, health_residual=args.health_residual)
+    check_fits(policy, datasets[0])
+    # The frozen head keeps the normalisation statistics it was trained with (from_base copies them).
+    dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
+    result = train(policy, dataset, config, output, trainable=args.trainable, logger_type=args.logger)
+    print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}) on {len(dataset)} frames, final loss {result.final_loss:.4f}")
+    return result
 
 
 def main() -> None:
@@ -105,6 +132,14 @@ def main() -> None:
         "--policy-first", action="store_true",
         help="when recording: the base plays each episode and the expert demonstrates only those it fails",
     )
+    parser.add_argument(
+        "--dagger-rounds", type=int, default=0,
+        help="DAgger: this many rounds of recording the latest model's rollouts with expert labels and retraining on all data",
+    )
+    parser.add_argument(
+        "--expert-share", type=float, default=0.5,
+        help="DAgger: probability that a chunk of a recorded rollout is executed from the expert instead of the model",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/finetune"))
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--steps", type=int, default=None)
@@ -115,6 +150,10 @@ def main() -> None:
         help="keep action targets beyond the base's q01/q99 beyond [-1, 1] (a weak joint needs larger commands)",
     )
     parser.add_argument("--healthy-anchored", action="store_true", help="projector f(h) - f(1): healthy input = the base's")
+    parser.add_argument(
+        "--health-residual", action="store_true",
+        help="add the health-gated residual on the head's chunk (zero when healthy); train it with --trainable health_residual",
+    )
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
     parser.add_argument("--eval-episodes", type=int, default=1, help="per task and condition")
     parser.add_argument(
@@ -141,21 +180,28 @@ def main() -> None:
         PolicyFirstEpisodes(base) if args.policy_first else ExpertEpisodes(),
         workers=args.workers,
     )
-    dataset = open_training_dataset(data)
-    policy = HealthConditionedVLA.from_base(base, healthy_anchored=args.healthy_anchored)
-    check_fits(policy, dataset)
-    outside = out_of_range_targets(policy, dataset)
-    print("frames with actions outside the base's q01/q99, by degraded joint (-1: healthy; clipped as targets"
-          f" unless --unclipped-targets): {', '.join(f'{joint}: {share:.0%}' for joint, share in outside.items())}")
-    # The frozen head keeps the normalisation statistics it was trained with (from_base copies them).
     train_config = TrainConfig.paper() if args.config == "paper" else TrainConfig(steps=600, lr=1e-3, warmup_steps=50)
     if args.steps is not None:
         train_config.steps = args.steps
     if args.lr is not None:
         train_config.lr = args.lr
     train_config.clip_action_targets = not args.unclipped_targets
-    result = train(policy, dataset, train_config, args.output, trainable=args.trainable, logger_type=args.logger)
-    print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}), final loss {result.final_loss:.4f}")
+    base_model = HealthConditionedVLA.from_pretrained(base)
+    datasets = [open_training_dataset(data)]
+    report_action_range(base_model, datasets[0], str(data))
+    result = fine_tune(base, datasets, train_config, args.output, args)
+    for round_index in range(1, args.dagger_rounds + 1):
+        # Successful episodes only: after a failure the expert's waypoint schedule may have
+        # moved on (it advances on time-outs) while the bowl was never grasped.
+        labelled = ensure_dataset(
+            expert_labelled_data_root(data, result.model_dir, args.expert_share),
+            finetune_plan(args.episodes_per_cell, args.healthy_per_task),
+            ExpertLabelledEpisodes(result.model_dir, args.expert_share),
+            workers=args.workers,
+        )
+        datasets.append(open_training_dataset(labelled))
+        report_action_range(base_model, datasets[-1], str(labelled))
+        result = fine_tune(base, datasets, train_config, args.output / f"dagger_round_{round_index}", args)
 
     # Held-out init states (the fine-tuning data starts from 0..24); a fresh evaluation for this
     # model, and the frozen base's episodes from its cache (played once per base and grid).

@@ -25,7 +25,14 @@ from hvla.data.collection import (
 from hvla.envs import DegradedArmEnv, ExecutionNoise
 from hvla.expert import ExpertPolicy
 from hvla.health import health_from_weakness
-from hvla.rollouts import ExpertEpisodes, PolicyEpisodes, PolicyFirstEpisodes, play
+from hvla.rollouts import (
+    EXECUTED_ACTION_KEY,
+    ExpertEpisodes,
+    ExpertLabelledEpisodes,
+    PolicyEpisodes,
+    PolicyFirstEpisodes,
+    play,
+)
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 
@@ -146,3 +153,31 @@ def test_policy_first_keeps_the_policys_successes_and_the_experts_rescues(tmp_pa
     with EpisodeWriter(config) as writer:
         collect([solved, hovered], writer, PolicyFirstEpisodes(SHIPPED_BASE), Source.SCRIPTED)
     assert read_episode_metadata(config.root)["source"].tolist() == ["policy", "scripted"]
+
+
+def test_expert_labelled_episodes_execute_whole_chunks_and_record_the_experts_labels(tmp_path):
+    spec = EpisodeSpec.make(0, 30, health_from_weakness(1, 0.3))  # the base fails it, the expert does not
+    expert_only = ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=1.0)()(spec)
+    assert torch.equal(expert_only["action"], ExpertEpisodes()()(spec)["action"])
+    assert torch.equal(expert_only[EXECUTED_ACTION_KEY], expert_only["action"])
+
+    policy_only = ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=0.0)()(spec)
+    assert torch.equal(policy_only[EXECUTED_ACTION_KEY], PolicyEpisodes(SHIPPED_BASE)()(spec)["action"])
+    labels = policy_only["action"]
+    assert not torch.allclose(labels, policy_only[EXECUTED_ACTION_KEY])
+    assert labels.abs().max() <= 1 and set(labels[:, 6].tolist()) <= {-1.0, 1.0}
+
+    mixed = ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=0.5)()
+    rollout = mixed(spec)
+    assert torch.equal(rollout["action"], mixed(spec)["action"])  # the chunk draws follow the spec's seed
+    chunks = (rollout[EXECUTED_ACTION_KEY] == rollout["action"]).all(-1).split(8)
+    expert_chunks = [bool(chunk.all()) for chunk in chunks[:-1]]
+    assert any(expert_chunks) and not all(expert_chunks)
+    assert all(chunk.all() or not chunk.any() for chunk in chunks)  # whole chunks from one of them
+    assert (rollout[SOURCE_KEY] == Source.EXPERT_LABELLED).all()
+    config = RecordingConfig(root=tmp_path / "data", keep_only_successful=False)
+    with EpisodeWriter(config) as writer:
+        collect([spec], writer, ExpertLabelledEpisodes(SHIPPED_BASE), Source.SCRIPTED)
+    assert read_episode_metadata(config.root)["source"].tolist() == ["expert_labelled"]
+    with pytest.raises(ValueError, match="expert_share is a probability"):
+        ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=1.5)

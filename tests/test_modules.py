@@ -199,6 +199,28 @@ def test_healthy_anchored_projector_keeps_healthy_input_exactly():
     assert not torch.allclose(conditioned(degraded)[NORMALIZED_CHUNK_KEY], blind(degraded.clone())[NORMALIZED_CHUNK_KEY])
 
 
+def test_health_residual_starts_at_zero_and_keeps_healthy_chunks_exactly():
+    torch.manual_seed(0)
+    conditioned = HealthConditionedVLA(dataclasses.replace(tiny_config(), health_residual=True)).eval()
+    blind = tiny_policy(use_health=False, seed=1)
+    blind.load_state_dict({k: v for k, v in conditioned.state_dict().items() if ".health_" not in k})
+    data = observation(4)
+    data[HEALTH_KEY][:, 5] = 0.4
+    assert torch.equal(conditioned(data.clone())[NORMALIZED_CHUNK_KEY], blind(data.clone())[NORMALIZED_CHUNK_KEY])
+    with torch.no_grad():
+        for parameter in conditioned.stage("health_residual").parameters():
+            parameter.normal_(std=2.0)  # as if trained
+    degraded = conditioned(data.clone())[NORMALIZED_CHUNK_KEY]
+    assert not torch.allclose(degraded, blind(data.clone())[NORMALIZED_CHUNK_KEY])
+    assert degraded.abs().max() > 1  # beyond the range the head was trained in
+    healthy = data.clone()
+    healthy[HEALTH_KEY][:] = 1.0
+    assert torch.equal(conditioned(healthy.clone())[NORMALIZED_CHUNK_KEY], blind(healthy.clone())[NORMALIZED_CHUNK_KEY])
+    assert "health_residual" in conditioned.parameter_groups()
+    with pytest.raises(ValueError, match="health_residual needs use_health=True"):
+        dataclasses.replace(tiny_config(use_health=False), health_residual=True)
+
+
 @pytest.mark.parametrize(
     ("health", "message"),
     [
@@ -339,8 +361,14 @@ def test_save_load_round_trip(tmp_path):
     with torch.no_grad():
         policy.stage("health_projector").fc2.weight.normal_()
     policy.save_pretrained(tmp_path)
-    policy.save_pretrained(tmp_path)  # re-saving replaces, leaving one weights file
-    assert len(list(tmp_path.glob("model-*.safetensors"))) == 1
+    first = sorted(path.read_bytes() for path in tmp_path.iterdir())
+    policy.save_pretrained(tmp_path)  # the same weights: the same files (a checksum identifies them)
+    assert sorted(path.read_bytes() for path in tmp_path.iterdir()) == first
+    with torch.no_grad():
+        policy.stage("health_projector").fc2.bias.add_(1.0)
+    policy.save_pretrained(tmp_path)  # other weights: another file, which replaces the old one
+    weights = list(tmp_path.glob("model-*.safetensors"))
+    assert len(weights) == 1 and weights[0].read_bytes() not in first
     loaded = HealthConditionedVLA.from_pretrained(tmp_path)
     assert not loaded.training and loaded.config == policy.config
     data = observation(3)

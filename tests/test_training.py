@@ -1,16 +1,26 @@
 """Chunk BC training: the loss falls, only the intended parameters move, resume is exact, bad input fails."""
 
 import json
+import math
 import shutil
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
+from torch.utils.data import ConcatDataset
 
-from hvla.data import EpisodeWriter, RecordingConfig, Source, load_quantile_stats, open_training_dataset
+from hvla.data import (
+    EpisodeWriter,
+    RecordingConfig,
+    Source,
+    batch_to_tensordict,
+    load_quantile_stats,
+    make_dataloader,
+    open_training_dataset,
+)
 from hvla.data.collection import collect, healthy_plan
-from hvla.keys import ACTION_IS_PAD_KEY
+from hvla.keys import ACTION_IS_PAD_KEY, HEALTH_KEY
 from hvla.modules import (
     NORMALIZED_CHUNK_KEY,
     ActionHeadConfig,
@@ -59,8 +69,6 @@ def test_l1_chunk_loss_masks_padded_steps(dataset_root):
     policy = _base(dataset_root).eval()
     loss = chunk_bc_loss(policy)
     dataset = open_training_dataset(dataset_root)
-    from hvla.data import batch_to_tensordict
-
     batch = add_bc_targets(batch_to_tensordict(torch.utils.data.default_collate([dataset[i] for i in (0, len(dataset) - 1)])), policy)
     assert batch[ACTION_IS_PAD_KEY][1].sum() == 7  # the last frame's chunk is all padding but its first step
     prediction = policy(batch.clone())[NORMALIZED_CHUNK_KEY]
@@ -101,6 +109,14 @@ def test_training_lowers_the_loss(dataset_root, tmp_path):
     assert HealthConditionedVLA.from_pretrained(result.model_dir).config == policy.config
 
 
+def test_training_reads_datasets_aggregated_with_concat_dataset(dataset_root, tmp_path):
+    # bc_finetune's DAgger rounds train on the expert data plus every round's labelled rollouts.
+    dataset = open_training_dataset(dataset_root)
+    aggregate = ConcatDataset([dataset, dataset])
+    result = train(_base(dataset_root), aggregate, TrainConfig(steps=4, **CONFIG), tmp_path)
+    assert result.steps == 4 and math.isfinite(result.final_loss)
+
+
 def test_finetuning_changes_only_the_projector_and_queries(dataset_root, tmp_path):
     base_dir = tmp_path / "base"
     _base(dataset_root).save_pretrained(base_dir)
@@ -111,6 +127,21 @@ def test_finetuning_changes_only_the_projector_and_queries(dataset_root, tmp_pat
     assert changed, "nothing trained"
     assert all("health_projector" in k or "action_queries" in k for k in changed), sorted(changed)
     assert any("health_projector" in k for k in changed) and any("action_queries" in k for k in changed)
+
+
+def test_a_residual_from_a_base_starts_as_the_base_and_trains_alone(dataset_root, tmp_path):
+    base_dir = tmp_path / "base"
+    _base(dataset_root).save_pretrained(base_dir)
+    base = HealthConditionedVLA.from_pretrained(base_dir)
+    policy = HealthConditionedVLA.from_base(base_dir, health_residual=True).eval()
+    batch = batch_to_tensordict(next(iter(make_dataloader(open_training_dataset(dataset_root), batch_size=4, shuffle=False))))
+    batch[HEALTH_KEY][:, 5] = 0.5
+    assert torch.equal(policy(batch.clone())[NORMALIZED_CHUNK_KEY], base(batch.clone())[NORMALIZED_CHUNK_KEY])
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    config = TrainConfig(steps=6, clip_action_targets=False, **CONFIG)
+    train(policy, open_training_dataset(dataset_root), config, tmp_path / "run", trainable=["health_residual"])
+    changed = {k for k, v in policy.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(".health_residual." in k for k in changed), sorted(changed)
 
 
 def test_a_killed_run_resumes_to_the_same_result(dataset_root, tmp_path):

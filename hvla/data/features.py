@@ -60,6 +60,8 @@ class Source(IntEnum):
     SCRIPTED = 0
     TELEOP = 1
     POLICY = 2
+    #: A policy drove (with some chunks from the expert), the scripted expert labelled every frame (DAgger).
+    EXPERT_LABELLED = 3
 
 
 #: A rollout may say who produced it (``Source`` codes, one per step); recording keeps that.

@@ -99,7 +99,7 @@ def batch_to_tensordict(batch: dict[str, Any]) -> TensorDict:
 def read_episode_metadata(root: str | Path) -> pd.DataFrame:
     """One row per episode (index ``episode_index``): task, length and the ``meta.*`` values.
 
-    ``init_health`` holds float32 arrays; ``source`` is decoded to "scripted", "teleop" or "policy".
+    ``init_health`` holds float32 arrays; ``source`` is the lower-case name of its ``Source`` code.
     """
     names = ["episode_index", "frame_index", "task_index", *_EPISODE_COLUMNS]
     frames = read_frame_table(root, names).to_pandas()

@@ -20,7 +20,7 @@ from hvla.modules.policy import (
     TASK_FEATURES_KEY,
     HealthConditionedVLA,
 )
-from hvla.modules.projectors import HealthProjector, ProprioProjector, VisionProjector, validate_health_batch
+from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector, VisionProjector, validate_health_batch
 
 __all__ = [
     "ACTION_QUERY_FEATURES_KEY",
@@ -35,6 +35,7 @@ __all__ = [
     "HashingTokenizer",
     "HealthConditionedVLA",
     "HealthProjector",
+    "HealthResidual",
     "HealthVLAConfig",
     "NORMALIZED_CHUNK_KEY",
     "NORMALIZED_STATE_KEY",

@@ -157,6 +157,8 @@ class HealthVLAConfig:
     health_hidden_dim: int = 128
     #: Project f_h(h) - f_h(1), so a healthy arm gets the base's input exactly (not in the paper).
     healthy_anchored: bool = False
+    #: Add ``HealthResidual`` after the head (hidden width ``health_hidden_dim``; not in the paper).
+    health_residual: bool = False
     state_dim: int = STATE_DIM
     #: Action dims passed through normalisation unchanged: the gripper (-1 open, +1 close).
     unnormalized_action_dims: tuple[int, ...] = (ACTION_DIM - 1,)
@@ -166,6 +168,8 @@ class HealthVLAConfig:
     color_jitter: bool = False
 
     def __post_init__(self) -> None:
+        if self.health_residual and not self.use_health:
+            raise ValueError("HealthVLAConfig: health_residual needs use_health=True (it reads the health vector)")
         bad = [d for d in self.unnormalized_action_dims if not 0 <= d < self.head.action_dim]
         if bad:
             raise ValueError(f"HealthVLAConfig: unnormalized_action_dims {bad} outside 0..{self.head.action_dim - 1}")

@@ -13,6 +13,8 @@ Stages and keys (each stage is a TensorDictModule; take any of them into your ow
                        (absent when config.use_health=False)  -> PROPRIO_TOKEN_KEY
     action_head        TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY, PROPRIO_TOKEN_KEY
                                                               -> NORMALIZED_CHUNK_KEY [.., 8, 7]
+    health_residual    NORMALIZED_CHUNK_KEY, PROPRIO_TOKEN_KEY, ("observation", "health")
+                       (only with config.health_residual)     -> NORMALIZED_CHUNK_KEY
     unnormalize_action NORMALIZED_CHUNK_KEY                   -> ("vla_action", "chunk") [.., 8, 7]
 
 Only NORMALIZED_CHUNK_KEY and ("vla_action", "chunk") (env units) are written back to the
@@ -26,6 +28,7 @@ In an env: ``MultiStepActorWrapper(policy, n_steps=8)`` on a batched env with ``
 dataset batch overwrites that batch's ("vla_action", "chunk"): read the target first.
 """
 
+import hashlib
 import json
 import os
 import uuid
@@ -46,7 +49,7 @@ from hvla.modules.augmentation import ImageAugmentation
 from hvla.modules.backbones import build_backbone
 from hvla.modules.configs import HealthVLAConfig
 from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, feature_statistics
-from hvla.modules.projectors import HealthProjector, ProprioProjector
+from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector
 
 #: The head's prediction in normalised action space (a root key: ``vla_action`` takes only ``chunk``).
 NORMALIZED_CHUNK_KEY: NestedKey = "normalized_action_chunk"
@@ -106,6 +109,12 @@ class HealthConditionedVLA(TensorDictSequential):
             in_keys=[TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY, PROPRIO_TOKEN_KEY],
             out_keys=[NORMALIZED_CHUNK_KEY],
         )
+        if config.health_residual:
+            stages["health_residual"] = TensorDictModule(
+                HealthResidual(head.chunk_size, head.action_dim, head.width, config.health_hidden_dim),
+                in_keys=[NORMALIZED_CHUNK_KEY, PROPRIO_TOKEN_KEY, HEALTH_KEY],
+                out_keys=[NORMALIZED_CHUNK_KEY],
+            )
         stages["unnormalize_action"] = TensorDictModule(
             BoundsQ99Normalizer(head.action_dim, config.unnormalized_action_dims, inverse=True),
             in_keys=[NORMALIZED_CHUNK_KEY],
@@ -146,9 +155,10 @@ class HealthConditionedVLA(TensorDictSequential):
     # -- fine-tuning ------------------------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         """Every parameter in exactly one named group: the backbone's groups plus
-        ``proprio_projector``, ``health_projector`` (if used) and ``action_head``."""
+        ``proprio_projector``, ``health_projector`` (if used), ``action_head`` and
+        ``health_residual`` (if used)."""
         groups = dict(self.stage("backbone").parameter_groups())
-        for name in ("proprio_projector", "health_projector", "action_head"):
+        for name in ("proprio_projector", "health_projector", "action_head", "health_residual"):
             if name in self.module:
                 groups[name] = list(self.stage(name).parameters())
         return groups
@@ -175,15 +185,22 @@ class HealthConditionedVLA(TensorDictSequential):
     def save_pretrained(self, directory: str | os.PathLike) -> None:
         """Write ``config.json`` and the weights (normalisation statistics included) to ``directory``.
 
-        Atomic: the weights go to a new uniquely named file, then ``config.json``, which names
-        that file, replaces the old one by rename. An interrupted save leaves the previous
-        checkpoint loadable; weight files no longer named are removed afterwards.
+        Atomic: the weights go to a file named after a hash of its bytes, then ``config.json``,
+        which names that file, replaces the old one by rename. An interrupted save leaves the
+        previous checkpoint loadable; weight files no longer named are removed afterwards. The
+        same weights always give the same files, so a checksum of the directory identifies them.
         """
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        weights_file = f"model-{uuid.uuid4().hex[:12]}.safetensors"
         tensors = {name: value.detach().cpu().contiguous() for name, value in self.state_dict().items()}
-        _write_atomically(directory / weights_file, lambda path: save_file(tensors, path))
+        temp = directory / f".weights.tmp-{uuid.uuid4().hex[:8]}"
+        try:
+            save_file(tensors, temp)
+            _flush_to_disk(temp)
+            weights_file = f"model-{_file_digest(temp)[:12]}.safetensors"
+            os.replace(temp, directory / weights_file)
+        finally:
+            temp.unlink(missing_ok=True)
         manifest = {"format_version": FORMAT_VERSION, "weights_file": weights_file, "config": self.config.to_dict()}
         _write_atomically(directory / CONFIG_FILE, lambda path: path.write_text(json.dumps(manifest, indent=2)))
         for stale in directory.glob("model-*.safetensors"):
@@ -215,7 +232,8 @@ class HealthConditionedVLA(TensorDictSequential):
         """A health-conditioned model initialised from a health-blind base checkpoint.
 
         Every base weight (and its normalisation statistics) is copied; the new Health Projector
-        starts at zero, so the result predicts exactly what the base does. ``overrides`` change
+        (and ``HealthResidual``, with ``health_residual=True``) starts at zero, so the result
+        predicts exactly what the base does. ``overrides`` change
         fields of the config (e.g. ``health_hidden_dim``, ``image_crop_area``).
         """
         base = cls.from_pretrained(base_directory)
@@ -223,8 +241,9 @@ class HealthConditionedVLA(TensorDictSequential):
             raise ValueError(f"{base_directory} is already health-conditioned; load it with from_pretrained")
         config = HealthVLAConfig.from_dict({**base.config.to_dict(), **overrides, "use_health": True})
         model = cls(config)
-        projector = {k: v for k, v in model.state_dict().items() if k.startswith("module.health_projector.")}
-        model.load_checked_state_dict({**base.state_dict(), **projector}, source=str(base_directory))
+        new_stages = ("module.health_projector.", "module.health_residual.")
+        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(new_stages)}
+        model.load_checked_state_dict({**base.state_dict(), **fresh}, source=str(base_directory))
         return model
 
     def load_checked_state_dict(self, tensors: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
@@ -255,13 +274,26 @@ def _preview(items: list[str], limit: int = 5) -> str:
     return f"[{shown}{f', ... ({len(items)} in all)' if len(items) > limit else ''}]"
 
 
+def _file_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes, read in blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _flush_to_disk(path: Path) -> None:
+    with open(path, "rb+") as handle:
+        os.fsync(handle.fileno())
+
+
 def _write_atomically(path: Path, write: Callable[[Path], Any]) -> None:
     """Write via ``write(temp path)``, flush to disk, then rename onto ``path``."""
     temp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         write(temp)
-        with open(temp, "rb+") as handle:
-            os.fsync(handle.fileno())
+        _flush_to_disk(temp)
         os.replace(temp, path)
     finally:
         temp.unlink(missing_ok=True)

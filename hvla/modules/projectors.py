@@ -1,4 +1,5 @@
-"""Small MLPs that map inputs to the backbone/head width: proprio, health and vision projectors."""
+"""Small MLPs that map inputs to the backbone/head width (proprio, health and vision projectors)
+and the health-gated residual on the head's chunk."""
 
 import torch
 from torch import nn
@@ -77,6 +78,37 @@ class HealthProjector(nn.Module):
 
     def forward(self, proprio_token: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
         return proprio_token + self.project(health)
+
+
+class HealthResidual(nn.Module):
+    """A health-gated correction of the head's normalised chunk (not in the paper).
+
+    chunk + r(chunk, token, h) - r(chunk, token, 1), with r an MLP over the flattened chunk, the
+    proprio token and h whose last layer starts at zero: the model starts as its base and a
+    healthy arm always gets the head's chunk exactly. The Health Projector's offset reaches the
+    actions only through the frozen head's attention, which was trained on the healthy action
+    range; this residual moves each action directly, so it can produce commands the head never
+    learnt (the large rotations that make up for a weak wrist). Train it on unclipped targets.
+    """
+
+    def __init__(self, chunk_size: int, action_dim: int, token_width: int, hidden_dim: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(chunk_size * action_dim + token_width + NUM_JOINTS, hidden_dim)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_dim, chunk_size * action_dim)
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+
+    def _mlp(self, context: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(torch.cat([context, health.to(context.dtype)], dim=-1))))
+
+    def forward(self, chunk: torch.Tensor, proprio_token: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
+        """chunk [..., C, A], proprio_token [..., d], health [..., 7] -> corrected chunk [..., C, A]."""
+        validate_health_batch(health)
+        context = torch.cat([chunk.flatten(-2), proprio_token], dim=-1)
+        # Both terms with same-shaped inputs, so a healthy arm's correction is exactly zero (see HealthProjector).
+        correction = self._mlp(context, health) - self._mlp(context, torch.ones_like(health))
+        return chunk + correction.unflatten(-1, chunk.shape[-2:])
 
 
 class VisionProjector(nn.Module):
