@@ -12,6 +12,9 @@ between the IK solutions (through intermediate Cartesian waypoints), so the arm 
 degraded joint for what it cannot do. The health-blind expert runs the nominal plan.
 """
 
+import dataclasses
+import json
+import zlib
 from dataclasses import dataclass
 
 import mujoco
@@ -75,6 +78,19 @@ class ExpertConfig:
     stall_progress: float = 0.0005
     #: Steps at a waypoint before the stall rule applies (a weak arm starts slowly).
     stall_after: int = 12
+    #: The health-aware expert scales ``rotation_gain`` by the lowest health among these joints:
+    #: a weak wrist turns the hand slowly, and chasing the orientation error at the full gain
+    #: saturates the rotation commands, which the controller then spreads over the other joints,
+    #: dragging the hand off its path (J5 at w = 0.9: 8 of 20 at the full gain, 20 of 20 at 0.2).
+    #: () keeps the gain fixed.
+    rotation_gain_joints: tuple[int, ...] = (4, 5, 6)
+
+
+def expert_version(config: ExpertConfig | None = None) -> str:
+    """Eight hex digits naming an expert configuration: caches of recorded episodes are keyed by it,
+    so changing a rule of the expert (a field of ``ExpertConfig``) records afresh."""
+    fields = dataclasses.asdict(config or ExpertConfig())
+    return f"{zlib.crc32(json.dumps(fields, sort_keys=True, default=float).encode()):08x}"
 
 
 def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -106,6 +122,7 @@ class ScriptedExpert:
         self._distances: list[float] = []
         self.plan: GraspCandidate | None = None
         self.plan_feasible = False
+        self._rotation_gain = self.config.rotation_gain
 
     # -- planning -----------------------------------------------------------------------------
     def reset(self) -> None:
@@ -132,6 +149,8 @@ class ScriptedExpert:
         if self.plan is None:
             _, self._waypoints, self.plan = fallback
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
+        joints = list(self.config.rotation_gain_joints)
+        self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
 
     def _candidates(self) -> list[GraspCandidate]:
         c = self.config
@@ -279,7 +298,7 @@ class ScriptedExpert:
         action = np.zeros(7)
         action[:3] = np.clip(self.config.position_gain * error / POSITION_SCALE, -1, 1)
         rotation = _rotation_error(waypoint.rotation, data.site_xmat[site].reshape(3, 3))
-        action[3:6] = np.clip(self.config.rotation_gain * rotation / ROTATION_SCALE, -1, 1)
+        action[3:6] = np.clip(self._rotation_gain * rotation / ROTATION_SCALE, -1, 1)
         action[6] = waypoint.gripper
         if not self.done:
             self._advance(float(np.linalg.norm(error)), waypoint)

@@ -11,8 +11,9 @@
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
 one with ``recipes/pretrain.py``'s defaults if it is missing), (2) records the fine-tuning data
-with the health-aware expert if ``outputs/data/finetune`` is missing (cached for the next run;
-other ``--episodes-per-cell`` / ``--healthy-per-task`` sizes get their own directory):
+with the health-aware expert if ``outputs/data/finetune_expert<version>`` is missing (cached for
+the next run; other ``--episodes-per-cell`` / ``--healthy-per-task`` sizes and another expert get
+their own directory):
 every joint x paper weakness level x task plus healthy episodes, successful ones only
 (``--policy-first``: the base plays each one and the expert demonstrates only where it fails),
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
@@ -39,7 +40,17 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.data import open_training_dataset
 from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy_plan, with_execution_noise
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
-from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
+from hvla.expert import expert_version
+from hvla.evaluation import (
+    DEGRADED_POOL,
+    CheckpointAgent,
+    comparison_table,
+    evaluate_grid,
+    paired_differences,
+    paper_conditions,
+    to_markdown,
+    write_report,
+)
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.objectives import out_of_range_targets
 from hvla.rollouts import ExpertEpisodes, ExpertLabelledEpisodes, PolicyFirstEpisodes
@@ -60,9 +71,9 @@ def finetune_plan(episodes_per_cell: int, healthy_per_task: int, execution_noise
 def default_data_root(
     episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0, policy_first: Path | None = None
 ) -> Path:
-    """Where the recorded fine-tuning data is cached: one directory per plan (and per base, for
-    policy-first data, named after a checksum of its weights)."""
-    name = "finetune"
+    """Where the recorded fine-tuning data is cached: one directory per plan and expert version
+    (and per base, for policy-first data, named after a checksum of its weights)."""
+    name = f"finetune_expert{expert_version()}"
     if (episodes_per_cell, healthy_per_task) != (1, 5):
         name += f"_{episodes_per_cell}per_cell_{healthy_per_task}healthy"
     if execution_noise:
@@ -116,6 +127,23 @@ def fine_tune(base: Path, datasets: list, config: TrainConfig, output: Path, arg
     result = train(policy, dataset, config, output, trainable=args.trainable, logger_type=args.logger)
     print(f"fine-tuned {result.steps} steps ({', '.join(args.trainable)}) on {len(dataset)} frames, final loss {result.final_loss:.4f}")
     return result
+
+
+def differences_beyond_noise(paired: pd.DataFrame, alpha: float = 0.05) -> str:
+    """The cells where the two models differ at p < ``alpha`` (from ``paired_differences``), and the pooled grid."""
+    def describe(row) -> str:
+        return f"{row.condition} ({row.baseline_successes} -> {row.model_successes} of {row.pairs}, p={row.p_value:.2g})"
+
+    cells = paired[paired["condition"] != DEGRADED_POOL]
+    significant = cells[cells["p_value"] < alpha]
+    better = significant[significant["model_successes"] > significant["baseline_successes"]]
+    worse = significant[significant["model_successes"] < significant["baseline_successes"]]
+    pooled = paired[paired["condition"] == DEGRADED_POOL]
+    return "\n".join([
+        f"better at p < {alpha}: {', '.join(map(describe, better.itertuples())) or 'none'}",
+        f"worse at p < {alpha}: {', '.join(map(describe, worse.itertuples())) or 'none'}",
+        *(f"pooled: {describe(row)}" for row in pooled.itertuples()),
+    ])
 
 
 def main() -> None:
@@ -222,6 +250,8 @@ def main() -> None:
     print(f"\nsuccess (%), {args.eval_episodes} episode(s) per task and condition, held-out init states "
           f"(tables, heatmaps: {out}; the base's episodes: {base_dir}):")
     print(to_markdown(comparison_table(records, models, PAPER_WEAKNESS_LEVELS, args.eval_joints)))
+    print("\nhealth-conditioned vs base on the same episodes (exact McNemar test):")
+    print(differences_beyond_noise(paired_differences(records, *models[::-1])))
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from hvla.data import load_quantile_stats, open_training_dataset
 from hvla.data.collection import ensure_dataset, healthy_plan, with_execution_noise
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
 from hvla.evaluation import CheckpointAgent, Condition, evaluate_grid
+from hvla.expert import expert_version
 from hvla.rollouts import ExpertEpisodes
 from hvla.training import TrainConfig, train
 
@@ -39,7 +40,7 @@ def record_healthy_dataset(clean_per_task: int, noisy_per_task: int, noise: floa
     """The healthy expert dataset (cached under ``outputs/data``): clean demonstrations of init states
     0.., plus ``noisy_per_task`` DART episodes of the same init states."""
     plan = healthy_plan(clean_per_task)
-    name = f"healthy_{clean_per_task}"
+    name = f"healthy_{clean_per_task}_expert{expert_version()}"
     if noisy_per_task > 0:
         plan += with_execution_noise(healthy_plan(noisy_per_task), noise)
         name += f"_dart_{noisy_per_task}x{noise:g}"

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from hvla.evaluation import (
+    DEGRADED_POOL,
     RECORDS_FILE,
     CheckpointAgent,
     Condition,
@@ -23,7 +24,9 @@ from hvla.evaluation import (
     evaluate,
     grid_episodes,
     make_backend,
+    mcnemar_exact_p,
     onset_conditions,
+    paired_differences,
     paper_conditions,
     per_joint_table,
     read_records,
@@ -143,12 +146,41 @@ def test_records_hold_every_episode_and_the_expert_solves_healthy_cells(tiny_run
     assert expert["health"].tolist()[-1] == "1 1 1 0.5 1 1 1"
 
 
+def test_exact_mcnemar_matches_a_hand_computation():
+    assert mcnemar_exact_p(6, 0) == pytest.approx(2 / 2**6)  # all six discordant pairs one way
+    assert mcnemar_exact_p(7, 2) == pytest.approx(2 * (1 + 9 + 36) / 2**9)
+    assert mcnemar_exact_p(3, 3) == 1.0 and mcnemar_exact_p(0, 0) == 1.0
+    with pytest.raises(ValueError, match="counts must be >= 0"):
+        mcnemar_exact_p(-1, 2)
+
+
+def test_paired_differences_pair_the_same_episodes():
+    def records(model: str, outcomes: dict[str, list[bool]]) -> pd.DataFrame:
+        rows = [(model, 0, condition, episode, won) for condition, wins in outcomes.items() for episode, won in enumerate(wins)]
+        return pd.DataFrame(rows, columns=["model", "task", "condition", "episode", "success"])
+
+    base = records("base", {"healthy": [True, True], "J5-w0.9": [True] * 6 + [False] * 2, "J3-w0.3": [False] * 4})
+    ours = records("ours", {"healthy": [True, False], "J5-w0.9": [False] * 8, "J3-w0.3": [True, True, False, False]})
+    ours = pd.concat([ours, records("ours", {"J1-w0.5": [True]})])  # an episode the base did not play
+    table = paired_differences(pd.concat([base, ours]), "ours", "base").set_index("condition")
+    assert list(table.index) == ["healthy", "J5-w0.9", "J3-w0.3", DEGRADED_POOL]
+    wrist = table.loc["J5-w0.9"]
+    assert (wrist.pairs, wrist.model_successes, wrist.baseline_successes, wrist.only_baseline) == (8, 0, 6, 6)
+    assert wrist.p_value == pytest.approx(2 / 2**6)
+    pooled = table.loc[DEGRADED_POOL]  # J5 and J3, not the healthy pairs nor the unpaired episode
+    assert (pooled.pairs, pooled.only_model, pooled.only_baseline) == (12, 2, 6)
+    with pytest.raises(ValueError, match="share no"):
+        paired_differences(base, "ours", "base")
+
+
 def test_tables_say_what_the_records_hold(tiny_run):
     out, _ = tiny_run
     records = read_records(out / RECORDS_FILE)
     written = write_report(records, out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])
     for name in ["per_joint_expert-aware", "per_joint_tiny", "comparison", "per_task"]:
         assert out / "tables" / f"{name}.md" in written and out / "tables" / f"{name}.tex" in written
+    paired = pd.read_csv(out / "tables" / "paired_tiny_vs_expert-aware.csv").set_index("condition")
+    assert paired.loc["J3-w0.5", "baseline_successes"] == records.query("model == 'expert-aware' and condition == 'J3-w0.5'")["success"].sum()
 
     def recomputed(model: str, condition: str) -> tuple[int, int]:
         cell = records[(records["model"] == model) & (records["condition"] == condition)]

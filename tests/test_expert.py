@@ -5,7 +5,7 @@ import pytest
 
 from hvla.envs import DegradedArmEnv
 from hvla.envs.sim import ArmSim, SimConfig
-from hvla.expert import ExpertConfig, ExpertPolicy, ScriptedExpert
+from hvla.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
 from hvla.health import health_from_weakness
 
 
@@ -80,9 +80,24 @@ def actions_of_episode(task_id: int, init_state_id: int, health: np.ndarray, con
 
 
 @pytest.mark.parametrize("task_id", range(10))
-def test_stall_rule_leaves_healthy_demonstrations_unchanged(task_id):
-    """The base is trained on healthy demonstrations recorded before the rule existed."""
+def test_stall_and_rotation_gain_rules_leave_healthy_demonstrations_unchanged(task_id):
+    """The base is trained on healthy demonstrations recorded before the rules existed."""
     init_state_id = 40 + task_id
-    with_rule = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig())
-    without = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig(stall_window=None))
-    np.testing.assert_array_equal(with_rule, without)
+    with_rules = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig())
+    without = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig(stall_window=None, rotation_gain_joints=()))
+    np.testing.assert_array_equal(with_rules, without)
+
+
+def test_a_weak_wrist_turns_the_hand_gently_instead_of_saturating():
+    health = health_from_weakness(5, 0.9)
+    fixed = actions_of_episode(2, 30, health, ExpertConfig(rotation_gain_joints=()))
+    scaled = actions_of_episode(2, 30, health, ExpertConfig())
+    assert (np.abs(fixed[:, 3:6]).max(-1) >= 1).mean() > 0.5  # the full gain saturates most steps ...
+    assert np.abs(scaled[:, 3:6]).max() < 1 and len(scaled) < len(fixed) == 220  # ... and fails; 0.1 x the gain succeeds
+    blind = actions_of_episode(2, 30, health, ExpertConfig(health_aware=False))
+    assert (np.abs(blind[:, 3:6]).max(-1) >= 1).mean() > 0.5  # the health-blind expert cannot know
+
+
+def test_expert_version_names_the_configuration():
+    assert expert_version() == expert_version(ExpertConfig())
+    assert len({expert_version(), expert_version(ExpertConfig(stall_window=None)), expert_version(ExpertConfig(rotation_gain_joints=()))}) == 3

@@ -30,7 +30,14 @@ from hvla.evaluation.grid import (
 from hvla.evaluation.protocol import RunStats, evaluate, evaluate_grid, write_report
 from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, read_records
 from hvla.evaluation.runner import EpisodeRunner, EvalJob, run_job, write_rollout_video
-from hvla.evaluation.stats import Cell, cell_summary, wilson_interval
+from hvla.evaluation.stats import (
+    DEGRADED_POOL,
+    Cell,
+    cell_summary,
+    mcnemar_exact_p,
+    paired_differences,
+    wilson_interval,
+)
 from hvla.evaluation.tables import (
     Table,
     comparison_table,
@@ -51,6 +58,7 @@ __all__ = [
     "Cell",
     "CheckpointAgent",
     "Condition",
+    "DEGRADED_POOL",
     "EpisodeRecord",
     "EpisodeRunner",
     "EvalEpisode",
@@ -62,6 +70,8 @@ __all__ = [
     "Table",
     "between_conditions",
     "cell_summary",
+    "mcnemar_exact_p",
+    "paired_differences",
     "comparison_table",
     "conditions_table",
     "episode_seed",

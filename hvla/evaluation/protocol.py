@@ -22,7 +22,7 @@ from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
 from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
 from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest, exclusive_run, read_records
 from hvla.evaluation.runner import EvalJob, run_job
-from hvla.evaluation.stats import cell_summary
+from hvla.evaluation.stats import cell_summary, paired_differences
 from hvla.evaluation.tables import (
     Table,
     comparison_table,
@@ -181,6 +181,10 @@ def write_report(
     written += _write_table(per_task_table(records, models, levels, joints), tables, "per_task")
     if len(models) > 1:
         written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison")
+        for model in models[1:]:
+            path = tables / f"paired_{model}_vs_{models[0]}.csv"
+            paired_differences(records, model, models[0]).to_csv(path, index=False)
+            written.append(path)
     conditions = condition_order(records)
     paper = {Condition().name} | {Condition.single(j, w).name for j in joints for w in levels}
     others = [c for c in conditions if c not in paper]

@@ -1,4 +1,4 @@
-"""Success rates with 95% Wilson score intervals, per cell of the records."""
+"""Success rates with 95% Wilson score intervals, per cell of the records, and paired tests between models."""
 
 import math
 from collections.abc import Sequence
@@ -51,3 +51,40 @@ def cell_summary(records: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
     summary["ci_low"] = [low for low, _ in intervals]
     summary["ci_high"] = [high for _, high in intervals]
     return summary
+
+
+def mcnemar_exact_p(only_model: int, only_baseline: int) -> float:
+    """Two-sided exact McNemar p-value for paired successes: under "no difference" the pairs that
+    only one of the two won split Bin(only_model + only_baseline, 1/2)."""
+    if only_model < 0 or only_baseline < 0:
+        raise ValueError(f"counts must be >= 0, got {only_model} and {only_baseline}")
+    discordant = only_model + only_baseline
+    tail = sum(math.comb(discordant, i) for i in range(min(only_model, only_baseline) + 1)) / 2**discordant
+    return min(1.0, 2 * tail)
+
+
+#: The pooled row of :func:`paired_differences`: every condition but the healthy one.
+DEGRADED_POOL = "degraded (all)"
+
+
+def paired_differences(records: pd.DataFrame, model: str, baseline: str, healthy: str = "healthy") -> pd.DataFrame:
+    """Per condition (and pooled over every degraded one), ``model`` against ``baseline`` on the
+    episodes both played (same task, condition and episode index, so the same init state and
+    seed): pairs, each one's successes, the pairs only one of them won, and the exact McNemar p."""
+    keys = ["task", "condition", "episode"]
+    outcome = {name: records[records["model"] == name].set_index(keys)["success"].astype(bool) for name in (model, baseline)}
+    pairs = pd.concat([outcome[model].rename("model"), outcome[baseline].rename("baseline")], axis=1, join="inner")
+    if pairs.empty:
+        raise ValueError(f"{model!r} and {baseline!r} share no (task, condition, episode): nothing to pair")
+    pairs = pairs.reset_index()
+    pooled = pairs[pairs["condition"] != healthy].assign(condition=DEGRADED_POOL)
+    rows = []
+    for condition, group in pd.concat([pairs, pooled]).groupby("condition", sort=False):
+        only_model = int((group["model"] & ~group["baseline"]).sum())
+        only_baseline = int((group["baseline"] & ~group["model"]).sum())
+        rows.append({
+            "condition": condition, "pairs": len(group),
+            "model_successes": int(group["model"].sum()), "baseline_successes": int(group["baseline"].sum()),
+            "only_model": only_model, "only_baseline": only_baseline, "p_value": mcnemar_exact_p(only_model, only_baseline),
+        })
+    return pd.DataFrame(rows)
