@@ -81,9 +81,10 @@ class ExpertConfig:
     #: The health-aware expert scales ``rotation_gain`` by the lowest health among these joints:
     #: a weak wrist turns the hand slowly, and chasing the orientation error at the full gain
     #: saturates the rotation commands, which the controller then spreads over the other joints,
-    #: dragging the hand off its path (J5 at w = 0.9: 8 of 20 at the full gain, 20 of 20 at 0.2).
-    #: () keeps the gain fixed.
-    rotation_gain_joints: tuple[int, ...] = (4, 5, 6)
+    #: dragging the hand off its path. Only the wrist J5 by default: the expert solves J4 and J6
+    #: at every level either way, and their scaled demonstrations were harder to imitate
+    #: (README, Data). () keeps the gain fixed.
+    rotation_gain_joints: tuple[int, ...] = (5,)
 
 
 def expert_version(config: ExpertConfig | None = None) -> str:

@@ -119,8 +119,10 @@ class PolicyFirstEpisodes:
         return run
 
 
-#: In an expert-labelled rollout: the action the env executed (``action`` holds the expert's label).
+#: In an expert-labelled rollout: the action the env executed (``action`` holds the expert's label;
+#: recording keeps only the label).
 EXECUTED_ACTION_KEY = "executed_action"
+#: Where the driver puts the expert's label during the rollout (moved to ``action`` afterwards).
 EXPERT_ACTION_KEY = "expert_action"
 
 

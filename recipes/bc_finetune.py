@@ -19,7 +19,7 @@ every joint x paper weakness level x task plus healthy episodes, successful ones
 (3) adds a zero-initialised Health Projector to the base and trains only it and the action
 queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
 (``--dagger-rounds N``: N times, the last model drives the same plan with the expert labelling
-every frame, and a fresh projector trains on all data so far, in ``<output>/dagger_round_<i>``)
+every frame, and a fresh copy of the base trains on all data so far, in ``<output>/dagger_round_<i>``)
 and (4) evaluates base vs health-conditioned on held-out init states (healthy + ``--eval-joints`` x
 the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``;
 the frozen base's episodes are played once per base and kept in ``outputs/eval/bc_finetune``).
@@ -113,6 +113,7 @@ def check_fits(model: HealthConditionedVLA, dataset) -> None:
 
 
 def report_action_range(base: HealthConditionedVLA, dataset, name: str) -> None:
+    """Print the share of ``dataset``'s frames per degraded joint whose action the base's statistics would clip."""
     outside = out_of_range_targets(base, dataset)
     print(f"{name}: frames with actions outside the base's q01/q99, by degraded joint (-1: healthy; clipped as targets"
           f" unless --unclipped-targets): {', '.join(f'{joint}: {share:.0%}' for joint, share in outside.items())}")
@@ -192,6 +193,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
     args = parser.parse_args()
+    if not 0.0 <= args.expert_share <= 1.0:
+        parser.error(f"--expert-share is a probability, got {args.expert_share}")
     if args.policy_first and args.execution_noise:
         parser.error("--execution-noise perturbs the scripted expert; --policy-first records the base's own episodes")
     torch.set_num_threads(args.threads)
