@@ -213,8 +213,6 @@ def test_health_residual_starts_at_zero_and_keeps_healthy_chunks_exactly():
     degraded = conditioned(data.clone())[NORMALIZED_CHUNK_KEY]
     assert not torch.allclose(degraded, blind(data.clone())[NORMALIZED_CHUNK_KEY])
     assert degraded.abs().max() > 1  # beyond the range the head was trained in
-    gripper = conditioned.config.unnormalized_action_dims[0]
-    assert torch.equal(degraded[..., gripper], blind(data.clone())[NORMALIZED_CHUNK_KEY][..., gripper])  # the head's
     healthy = data.clone()
     healthy[HEALTH_KEY][:] = 1.0
     assert torch.equal(conditioned(healthy.clone())[NORMALIZED_CHUNK_KEY], blind(healthy.clone())[NORMALIZED_CHUNK_KEY])

@@ -111,10 +111,7 @@ class HealthConditionedVLA(TensorDictSequential):
         )
         if config.health_residual:
             stages["health_residual"] = TensorDictModule(
-                HealthResidual(
-                    head.chunk_size, head.action_dim, head.width, config.health_hidden_dim,
-                    corrected_dims=tuple(d for d in range(head.action_dim) if d not in config.unnormalized_action_dims),
-                ),
+                HealthResidual(head.chunk_size, head.action_dim, head.width, config.health_hidden_dim),
                 in_keys=[NORMALIZED_CHUNK_KEY, PROPRIO_TOKEN_KEY, HEALTH_KEY],
                 out_keys=[NORMALIZED_CHUNK_KEY],
             )

@@ -83,23 +83,19 @@ class HealthProjector(nn.Module):
 class HealthResidual(nn.Module):
     """A health-gated correction of the head's normalised chunk (not in the paper).
 
-    chunk + r(chunk, token, h) - r(chunk, token, 1) on the ``corrected_dims`` (the arm's; the
-    gripper's open/close timing is left to the head, which sees the cameras: corrected from the
-    proprio token alone, it closed the gripper at the first step of weak-wrist episodes). r is an
-    MLP over the flattened chunk, the proprio token and h whose last layer starts at zero: the
-    model starts as its base and a healthy arm always gets the head's chunk exactly. The Health
-    Projector's offset reaches the actions only through the frozen head's attention, which was
-    trained on the healthy action range; this residual moves each action directly, so it can
-    produce commands the head never learnt (the large rotations that make up for a weak wrist).
-    Train it on unclipped targets.
+    chunk + r(chunk, token, h) - r(chunk, token, 1), with r an MLP over the flattened chunk, the
+    proprio token and h whose last layer starts at zero: the model starts as its base and a
+    healthy arm always gets the head's chunk exactly. The Health Projector's offset reaches the
+    actions only through the frozen head's attention, which was trained on the healthy action
+    range; this residual moves each action directly, so it can produce commands the head never
+    learnt (the large rotations that make up for a weak wrist). Train it on unclipped targets.
     """
 
-    def __init__(self, chunk_size: int, action_dim: int, token_width: int, hidden_dim: int, corrected_dims: tuple[int, ...]) -> None:
+    def __init__(self, chunk_size: int, action_dim: int, token_width: int, hidden_dim: int) -> None:
         super().__init__()
-        self.register_buffer("corrected_dims", torch.tensor(corrected_dims, dtype=torch.long), persistent=False)
         self.fc1 = nn.Linear(chunk_size * action_dim + token_width + NUM_JOINTS, hidden_dim)
         self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden_dim, chunk_size * len(corrected_dims))
+        self.fc2 = nn.Linear(hidden_dim, chunk_size * action_dim)
         nn.init.zeros_(self.fc2.weight)
         nn.init.zeros_(self.fc2.bias)
 
@@ -112,8 +108,7 @@ class HealthResidual(nn.Module):
         context = torch.cat([chunk.flatten(-2), proprio_token], dim=-1)
         # Both terms with same-shaped inputs, so a healthy arm's correction is exactly zero (see HealthProjector).
         correction = self._mlp(context, health) - self._mlp(context, torch.ones_like(health))
-        correction = correction.unflatten(-1, (chunk.shape[-2], -1))
-        return chunk + torch.zeros_like(chunk).index_copy(-1, self.corrected_dims, correction)
+        return chunk + correction.unflatten(-1, chunk.shape[-2:])
 
 
 class VisionProjector(nn.Module):
