@@ -23,6 +23,7 @@ from hvla.modules import (
     CompactBackboneConfig,
     HealthConditionedVLA,
     HealthProjector,
+    HealthResidual,
     HealthVLAConfig,
     Qwen2BackboneConfig,
     validate_health_batch,
@@ -217,6 +218,9 @@ def test_health_residual_starts_at_zero_and_keeps_healthy_chunks_exactly():
     healthy[HEALTH_KEY][:] = 1.0
     assert torch.equal(conditioned(healthy.clone())[NORMALIZED_CHUNK_KEY], blind(healthy.clone())[NORMALIZED_CHUNK_KEY])
     assert "health_residual" in conditioned.parameter_groups()
+    # README's count at the shipped width: Linear(C A + d + 7, hidden) + Linear(hidden, C A).
+    shipped = HealthResidual(chunk_size=8, action_dim=7, token_width=128, hidden_dim=128)
+    assert sum(p.numel() for p in shipped.parameters()) == (56 + 128 + 7) * 128 + 128 + 128 * 56 + 56 == 31_800
     with pytest.raises(ValueError, match="health_residual needs use_health=True"):
         dataclasses.replace(tiny_config(use_health=False), health_residual=True)
 
