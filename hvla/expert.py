@@ -9,7 +9,10 @@ the rim, gripper tilt, lift height) it solves inverse kinematics for every waypo
 *shrunk* joint ranges, checks that every weak joint can hold those postures against gravity,
 and takes the first plan that passes; it then follows the joint-space path
 between the IK solutions (through intermediate Cartesian waypoints), so the arm never asks a
-degraded joint for what it cannot do. The health-blind expert runs the nominal plan.
+degraded joint for what it cannot do. When the checks reject the nominal (first) plan, it
+rehearses that plan in the simulation first and keeps it if it succeeds: the checks are
+conservative, and the nominal grasp is the one a policy already knows. The health-blind expert
+runs the nominal plan.
 """
 
 import dataclasses
@@ -26,12 +29,14 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
-from hvla.envs.arm_env import DegradedArmEnv
-from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, Simulation, quat_to_axis_angle
+from hvla.envs.arm_env import MAX_EPISODE_STEPS, DegradedArmEnv
+from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, ArmSim, Simulation, quat_to_axis_angle
 from hvla.health import NUM_JOINTS
 from hvla.keys import ACTION_KEY
 
 GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
+#: What a rehearsal saves and restores: everything the next physics step depends on.
+_SIM_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,12 @@ class ExpertConfig:
     #: at every level either way, and their scaled demonstrations were harder to imitate
     #: (README, Data). () keeps the gain fixed.
     rotation_gain_joints: tuple[int, ...] = (5,)
+    #: When the checks reject the preferred (first) candidate, rehearse it in the simulation (state
+    #: saved and restored; built-in scene only) and keep it if the rehearsal succeeds. The checks
+    #: are conservative: at J5 w=0.9 they reject the nominal grasp, which then succeeds in 40 of 40
+    #: episodes, and the expert switched to a turned grasp from another side that a policy sees in a
+    #: few demonstrations only and imitates far worse than the grasp it already knows (README, Data).
+    rehearse_preferred_plan: bool = True
 
 
 def expert_version(config: ExpertConfig | None = None) -> str:
@@ -136,12 +147,17 @@ class ScriptedExpert:
         health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         ranges = sim.joint_ranges(health)
         self._waypoints, self.plan, self.plan_feasible = [], None, False
+        joints = list(self.config.rotation_gain_joints)
+        self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
         fallback: tuple[float, list[Waypoint], GraspCandidate] | None = None
-        for candidate in self._candidates():
+        for index, candidate in enumerate(self._candidates()):
             waypoints = self._waypoints_for(candidate)
             residual, postures = self._solve_path(waypoints, ranges, give_up=self.config.ik_tolerance)
             if residual < self.config.ik_tolerance and self._holds_against_gravity(postures, health):
                 self._waypoints, self.plan, self.plan_feasible = self._follow_joint_path(waypoints, postures), candidate, True
+                break
+            if index == 0 and self.config.health_aware and self.config.rehearse_preferred_plan and self._rehearsal_succeeds(waypoints):
+                self._waypoints, self.plan, self.plan_feasible = waypoints, candidate, True
                 break
             if fallback is None or residual < fallback[0]:
                 fallback = (residual, waypoints, candidate)
@@ -150,8 +166,26 @@ class ScriptedExpert:
         if self.plan is None:
             _, self._waypoints, self.plan = fallback
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
-        joints = list(self.config.rotation_gain_joints)
-        self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
+
+    def _rehearsal_succeeds(self, waypoints: list[Waypoint]) -> bool:
+        """Play ``waypoints`` from the current state for an episode's length; restore the state after."""
+        sim = self.sim
+        if not isinstance(sim, ArmSim):  # LIBERO's env keeps state outside MjData
+            return False
+        saved = np.empty(mujoco.mj_stateSize(sim.model, _SIM_STATE))
+        mujoco.mj_getState(sim.model, sim.data, saved, _SIM_STATE)
+        self._waypoints = waypoints
+        self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
+        try:
+            for _ in range(MAX_EPISODE_STEPS):
+                if not sim.step(self.act()):
+                    return False
+                if sim.success():
+                    return True
+            return False
+        finally:
+            mujoco.mj_setState(sim.model, sim.data, saved, _SIM_STATE)
+            mujoco.mj_forward(sim.model, sim.data)
 
     def _candidates(self) -> list[GraspCandidate]:
         c = self.config

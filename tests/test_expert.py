@@ -80,11 +80,13 @@ def actions_of_episode(task_id: int, init_state_id: int, health: np.ndarray, con
 
 
 @pytest.mark.parametrize("task_id", range(10))
-def test_stall_and_rotation_gain_rules_leave_healthy_demonstrations_unchanged(task_id):
+def test_stall_rotation_gain_and_rehearsal_rules_leave_healthy_demonstrations_unchanged(task_id):
     """The base is trained on healthy demonstrations recorded before the rules existed."""
     init_state_id = 40 + task_id
     with_rules = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig())
-    without = actions_of_episode(task_id, init_state_id, np.ones(7), ExpertConfig(stall_window=None, rotation_gain_joints=()))
+    without = actions_of_episode(
+        task_id, init_state_id, np.ones(7), ExpertConfig(stall_window=None, rotation_gain_joints=(), rehearse_preferred_plan=False)
+    )
     np.testing.assert_array_equal(with_rules, without)
 
 
@@ -98,6 +100,26 @@ def test_a_weak_wrist_turns_the_hand_gently_instead_of_saturating():
     assert (np.abs(blind[:, 3:6]).max(-1) >= 1).mean() > 0.5  # the health-blind expert cannot know
 
 
+def test_rehearsal_keeps_the_preferred_grasp_and_leaves_the_simulation_as_it_was():
+    """J5 at w=0.9: the checks reject the nominal grasp, its rehearsal succeeds, so the expert keeps it."""
+    health = health_from_weakness(5, 0.9)
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(3, 30, health)
+    before = sim.data.qpos.copy(), sim.data.qvel.copy(), sim.data.time
+    expert = ScriptedExpert(sim)
+    expert.reset()
+    np.testing.assert_array_equal(sim.data.qpos, before[0])
+    np.testing.assert_array_equal(sim.data.qvel, before[1])
+    assert sim.data.time == before[2]
+    assert expert.plan == expert._candidates()[0]
+    checks_only = ScriptedExpert(sim, ExpertConfig(rehearse_preferred_plan=False))
+    checks_only.reset()
+    assert checks_only.plan != expert.plan
+    # The episode replays its rehearsal: the same physics from the same state.
+    assert run_episode(3, 30, health)
+
+
 def test_expert_version_names_the_configuration():
     assert expert_version() == expert_version(ExpertConfig())
-    assert len({expert_version(), expert_version(ExpertConfig(stall_window=None)), expert_version(ExpertConfig(rotation_gain_joints=()))}) == 3
+    assert len({expert_version(), expert_version(ExpertConfig(stall_window=None)), expert_version(ExpertConfig(rotation_gain_joints=())),
+                expert_version(ExpertConfig(rehearse_preferred_plan=False))}) == 4
