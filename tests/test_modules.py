@@ -29,6 +29,7 @@ from hvla.modules import (
     validate_health_batch,
 )
 from hvla.modules.action_head import RotaryEmbedding, apply_rotary
+from hvla.modules.projectors import weakness_hat_features
 
 IMAGE_SIZE = 32
 INSTRUCTIONS = ("pick up the black bowl", "put the bowl on the plate", "open the drawer")
@@ -200,6 +201,18 @@ def test_healthy_anchored_projector_keeps_healthy_input_exactly():
     assert not torch.allclose(conditioned(degraded)[NORMALIZED_CHUNK_KEY], blind(degraded.clone())[NORMALIZED_CHUNK_KEY])
 
 
+def test_weakness_hat_features_interpolate_between_knots():
+    health = torch.tensor([1.0, 0.9, 0.5, 0.1, 0.0, 0.75, 0.3])
+    features = weakness_hat_features(health, knots=5).reshape(7, 5)
+    torch.testing.assert_close(features.sum(-1), torch.ones(7))  # a partition of unity
+    torch.testing.assert_close(features[0], torch.tensor([1.0, 0, 0, 0, 0]))  # healthy: the first knot
+    torch.testing.assert_close(features[1], torch.tensor([0.6, 0.4, 0, 0, 0]))  # w = 0.1
+    torch.testing.assert_close(features[3], torch.tensor([0, 0, 0, 0.4, 0.6]))  # w = 0.9
+    torch.testing.assert_close(features[4], torch.tensor([0, 0, 0, 0, 1.0]))  # locked
+    # The features of a weakness are the linear interpolation of its neighbouring knots' features.
+    torch.testing.assert_close(features[6], 0.2 * features[2] + 0.8 * weakness_hat_features(torch.tensor([0.25]), 5))  # w = 0.7
+
+
 def test_health_residual_starts_at_zero_and_keeps_healthy_chunks_exactly():
     torch.manual_seed(0)
     conditioned = HealthConditionedVLA(dataclasses.replace(tiny_config(), health_residual=True)).eval()
@@ -218,9 +231,9 @@ def test_health_residual_starts_at_zero_and_keeps_healthy_chunks_exactly():
     healthy[HEALTH_KEY][:] = 1.0
     assert torch.equal(conditioned(healthy.clone())[NORMALIZED_CHUNK_KEY], blind(healthy.clone())[NORMALIZED_CHUNK_KEY])
     assert "health_residual" in conditioned.parameter_groups()
-    # README's count at the shipped width: Linear(C A + d + 7, hidden) + Linear(hidden, C A).
+    # README's count at the shipped width: Linear(C A + d + 7 knots, hidden) + Linear(hidden, C A).
     shipped = HealthResidual(chunk_size=8, action_dim=7, token_width=128, hidden_dim=128)
-    assert sum(p.numel() for p in shipped.parameters()) == (56 + 128 + 7) * 128 + 128 + 128 * 56 + 56 == 31_800
+    assert sum(p.numel() for p in shipped.parameters()) == (56 + 128 + 7 * 5) * 128 + 128 + 128 * 56 + 56 == 35_384
     with pytest.raises(ValueError, match="health_residual needs use_health=True"):
         dataclasses.replace(tiny_config(use_health=False), health_residual=True)
 

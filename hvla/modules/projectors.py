@@ -80,27 +80,41 @@ class HealthProjector(nn.Module):
         return proprio_token + self.project(health)
 
 
+def weakness_hat_features(health: torch.Tensor, knots: int) -> torch.Tensor:
+    """Each joint's weakness 1 - h in a hat basis over ``knots`` evenly spaced points of [0, 1]:
+    [..., 7] -> [..., 7 * knots]. Any piecewise-linear function of one joint's weakness is linear
+    in these features, so an MLP can learn corrections that rise and fall with it."""
+    weakness = (1.0 - health).unsqueeze(-1)
+    points = torch.linspace(0.0, 1.0, knots, dtype=weakness.dtype, device=weakness.device)
+    return (1.0 - (weakness - points).abs() * (knots - 1)).clamp(min=0.0).flatten(-2)
+
+
 class HealthResidual(nn.Module):
     """A health-gated correction of the head's normalised chunk (not in the paper).
 
     chunk + r(chunk, token, h) - r(chunk, token, 1), with r an MLP over the flattened chunk, the
-    proprio token and h whose last layer starts at zero: the model starts as its base and a
-    healthy arm always gets the head's chunk exactly. The Health Projector's offset reaches the
-    actions only through the frozen head's attention, which was trained on the healthy action
-    range; this residual moves each action directly, so it can produce commands the head never
-    learnt (the large rotations that make up for a weak wrist). Train it on unclipped targets.
+    proprio token and the health in a hat basis (:func:`weakness_hat_features`), whose last layer
+    starts at zero: the model starts as its base and a healthy arm always gets the head's chunk
+    exactly. The Health Projector's offset reaches the actions only through the frozen head's
+    attention, which was trained on the healthy action range; this residual moves each action
+    directly, so it can produce commands the head never learnt (the large rotations that make up
+    for a weak wrist). The hat basis lets the correction fall again where a weaker joint needs
+    less of it (the wrist at w = 0.9 needs far smaller rotations than at 0.5; with h fed raw the
+    residual carried the w = 0.5 correction over). Train it on unclipped targets.
     """
 
-    def __init__(self, chunk_size: int, action_dim: int, token_width: int, hidden_dim: int) -> None:
+    def __init__(self, chunk_size: int, action_dim: int, token_width: int, hidden_dim: int, health_knots: int = 5) -> None:
         super().__init__()
-        self.fc1 = nn.Linear(chunk_size * action_dim + token_width + NUM_JOINTS, hidden_dim)
+        self.health_knots = health_knots
+        self.fc1 = nn.Linear(chunk_size * action_dim + token_width + NUM_JOINTS * health_knots, hidden_dim)
         self.act = nn.GELU()
         self.fc2 = nn.Linear(hidden_dim, chunk_size * action_dim)
         nn.init.zeros_(self.fc2.weight)
         nn.init.zeros_(self.fc2.bias)
 
     def _mlp(self, context: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(torch.cat([context, health.to(context.dtype)], dim=-1))))
+        features = weakness_hat_features(health.to(context.dtype), self.health_knots)
+        return self.fc2(self.act(self.fc1(torch.cat([context, features], dim=-1))))
 
     def forward(self, chunk: torch.Tensor, proprio_token: torch.Tensor, health: torch.Tensor) -> torch.Tensor:
         """chunk [..., C, A], proprio_token [..., d], health [..., 7] -> corrected chunk [..., C, A]."""
