@@ -28,7 +28,7 @@ from hvla.modules import (
     HealthConditionedVLA,
     HealthVLAConfig,
 )
-from hvla.objectives import add_bc_targets, chunk_bc_loss, out_of_range_targets
+from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
 from hvla.rollouts import ExpertEpisodes
 from hvla.training import TRAINER_STATE, StepBatchSampler, TrainConfig, train
 
@@ -107,6 +107,17 @@ def test_training_lowers_the_loss(dataset_root, tmp_path):
     assert last < 0.7 * first
     assert (tmp_path / "loss_curve.png").stat().st_size > 1000
     assert HealthConditionedVLA.from_pretrained(result.model_dir).config == policy.config
+
+
+def test_per_condition_loss_falls_where_a_model_was_trained(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    policy = _base(dataset_root)
+    before = chunk_l1_by_condition(policy, dataset, frames_per_condition=64)
+    train(policy, dataset, TrainConfig(steps=20, **CONFIG), tmp_path)
+    after = chunk_l1_by_condition(policy, dataset, frames_per_condition=64)
+    assert list(before.index) == [(-1, 0.0)]  # the fixture's episodes are healthy
+    assert list(before.columns) == ["position", "rotation", "gripper"]
+    assert (after < before).all(axis=None), (before, after)
 
 
 def test_training_reads_datasets_aggregated_with_concat_dataset(dataset_root, tmp_path):

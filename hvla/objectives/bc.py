@@ -5,12 +5,16 @@ writes its prediction at ``NORMALIZED_CHUNK_KEY`` and the batch carries the data
 normalised with the policy's own BOUNDS_Q99 statistics, at the same key (``add_bc_targets``).
 """
 
+import numpy as np
 import pandas as pd
+import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tensordict import TensorDictBase
+from torch.utils.data import Subset
 from torchrl.objectives import BCLoss
 
-from hvla.data.features import META_DEGRADED_JOINT
+from hvla.data.features import META_DEGRADED_JOINT, META_WEAKNESS
+from hvla.data.reading import batch_to_tensordict, make_dataloader
 from hvla.keys import ACTION_IS_PAD_KEY, ACTION_KEY
 from hvla.modules import NORMALIZED_CHUNK_KEY, HealthConditionedVLA
 
@@ -35,3 +39,41 @@ def out_of_range_targets(policy: HealthConditionedVLA, dataset: LeRobotDataset) 
     frames = dataset.hf_dataset.select_columns([ACTION_KEY, META_DEGRADED_JOINT]).with_format("torch")[:]
     outside = (policy.normalize_action(frames[ACTION_KEY], clip=False).abs() > 1).any(-1)
     return pd.Series(outside.numpy()).groupby(frames[META_DEGRADED_JOINT].numpy()).mean().rename("outside q01/q99")
+
+
+#: Action dims per group in ``chunk_l1_by_condition``'s table.
+ACTION_GROUPS = {"position": slice(0, 3), "rotation": slice(3, 6), "gripper": slice(6, 7)}
+
+
+@torch.no_grad()
+def chunk_l1_by_condition(
+    policy: HealthConditionedVLA, dataset: LeRobotDataset, frames_per_condition: int = 96, seed: int = 0, batch_size: int = 32
+) -> pd.DataFrame:
+    """The BC loss of ``policy`` (unpadded L1 on unclipped normalised targets) per recorded condition and action group.
+
+    Up to ``frames_per_condition`` random frames (``seed``) of each (``meta.degraded_joint``,
+    ``meta.weakness``); one row per condition with the mean L1 of each of ``ACTION_GROUPS``. How well
+    a model fits each cell of its fine-tuning data, as opposed to how it does in closed loop.
+    """
+    columns = dataset.hf_dataset.select_columns([META_DEGRADED_JOINT, META_WEAKNESS]).with_format("numpy")[:]
+    conditions = pd.DataFrame({
+        "joint": columns[META_DEGRADED_JOINT].reshape(-1), "weakness": columns[META_WEAKNESS].reshape(-1).round(3)
+    })
+    rng = np.random.default_rng(seed)
+    picked = np.concatenate([
+        rng.choice(group.index.to_numpy(), size=min(frames_per_condition, len(group)), replace=False)
+        for _, group in conditions.groupby(["joint", "weakness"])
+    ])
+    policy.eval()
+    errors = []
+    for batch in make_dataloader(Subset(dataset, picked.tolist()), batch_size=batch_size, shuffle=False):
+        batch = batch_to_tensordict(batch)
+        target = policy.normalize_action(batch.get(ACTION_KEY), clip=False)
+        prediction = policy(batch.clone())[NORMALIZED_CHUNK_KEY]
+        unpadded = (~batch[ACTION_IS_PAD_KEY]).unsqueeze(-1).to(target.dtype)
+        errors.append(((prediction - target).abs() * unpadded).sum(-2) / unpadded.sum(-2))  # [B, 7]
+    error = torch.cat(errors).numpy()
+    table = conditions.loc[picked].reset_index(drop=True)
+    for name, dims in ACTION_GROUPS.items():
+        table[name] = error[:, dims].mean(-1)
+    return table.groupby(["joint", "weakness"]).mean()
