@@ -28,6 +28,8 @@ def main() -> None:
     parser.add_argument("--joints", type=int, nargs="*", default=None, help="only these degraded joints (-1: healthy)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.frames < 1:
+        parser.error(f"--frames must be at least 1, got {args.frames}")
 
     dataset = open_training_dataset(args.data)
     tables = {}

@@ -4,6 +4,7 @@ import json
 import math
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -118,6 +119,9 @@ def test_per_condition_loss_falls_where_a_model_was_trained(dataset_root, tmp_pa
     assert list(before.index) == [(-1, 0.0)]  # the fixture's episodes are healthy
     assert list(before.columns) == ["position", "rotation", "gripper"]
     assert (after < before).all(axis=None), (before, after)
+    frames = dataset.hf_dataset.remove_columns(["meta.weakness"])  # a dataset recorded without our metadata
+    with pytest.raises(ValueError, match="lacks \\['meta.weakness'\\]"):
+        chunk_l1_by_condition(policy, SimpleNamespace(hf_dataset=frames, root=dataset_root))
 
 
 def test_training_reads_datasets_aggregated_with_concat_dataset(dataset_root, tmp_path):

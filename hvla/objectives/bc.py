@@ -55,6 +55,9 @@ def chunk_l1_by_condition(
     ``meta.weakness``); one row per condition with the mean L1 of each of ``ACTION_GROUPS``. How well
     a model fits each cell of its fine-tuning data, as opposed to how it does in closed loop.
     """
+    missing = [name for name in (META_DEGRADED_JOINT, META_WEAKNESS) if name not in dataset.hf_dataset.column_names]
+    if missing:
+        raise ValueError(f"dataset {dataset.root} lacks {missing}: record it with hvla.data (EpisodeWriter) to get per-condition losses")
     columns = dataset.hf_dataset.select_columns([META_DEGRADED_JOINT, META_WEAKNESS]).with_format("numpy")[:]
     conditions = pd.DataFrame({
         "joint": columns[META_DEGRADED_JOINT].reshape(-1), "weakness": columns[META_WEAKNESS].reshape(-1).round(3)
