@@ -92,9 +92,9 @@ class ExpertConfig:
     rotation_gain_joints: tuple[int, ...] = (5,)
     #: When the checks reject the preferred (first) candidate, rehearse it in the simulation (state
     #: saved and restored; built-in scene only) and keep it if the rehearsal succeeds. The checks
-    #: are conservative: at J5 w=0.9 they reject the nominal grasp, which then succeeds in 40 of 40
-    #: episodes, and the expert switched to a turned grasp from another side that a policy sees in a
-    #: few demonstrations only and imitates far worse than the grasp it already knows (README, Data).
+    #: are conservative: at J5 w=0.9 they reject the nominal grasp, which the controller executes
+    #: (that cell's ceiling 97 -> 99%), and the expert switched to a turned grasp from another side
+    #: that a policy sees in a few demonstrations only (README, Data).
     rehearse_preferred_plan: bool = True
 
 
@@ -165,6 +165,11 @@ class ScriptedExpert:
                 break
         if self.plan is None:
             _, self._waypoints, self.plan = fallback
+        self._follow(self._waypoints)
+
+    def _follow(self, waypoints: list[Waypoint]) -> None:
+        """Start acting towards the first of ``waypoints``."""
+        self._waypoints = waypoints
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
 
     def _rehearsal_succeeds(self, waypoints: list[Waypoint]) -> bool:
@@ -174,8 +179,7 @@ class ScriptedExpert:
             return False
         saved = np.empty(mujoco.mj_stateSize(sim.model, _SIM_STATE))
         mujoco.mj_getState(sim.model, sim.data, saved, _SIM_STATE)
-        self._waypoints = waypoints
-        self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
+        self._follow(waypoints)
         try:
             for _ in range(MAX_EPISODE_STEPS):
                 if not sim.step(self.act()):

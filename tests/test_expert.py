@@ -114,7 +114,7 @@ def test_rehearsal_keeps_the_preferred_grasp_and_leaves_the_simulation_as_it_was
     assert expert.plan == expert._candidates()[0]
     checks_only = ScriptedExpert(sim, ExpertConfig(rehearse_preferred_plan=False))
     checks_only.reset()
-    assert checks_only.plan != expert.plan
+    assert checks_only.plan.rim_angle != expert.plan.rim_angle and checks_only.plan.tilt == pytest.approx(np.deg2rad(45))
     # The episode replays its rehearsal: the same physics from the same state.
     assert run_episode(3, 30, health)
 
