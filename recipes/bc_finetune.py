@@ -1,13 +1,13 @@
-"""Fine-tune a health-conditioned policy from a health-blind base: the paper's method, end to end.
+"""Fine-tune a health-conditioned policy from a health-blind base, end to end: the main job.
 
     python recipes/bc_finetune.py                       # the main job, on the embedded defaults
+    python recipes/bc_finetune.py --method paper        # the paper's trainable set: projector + action queries
+    python recipes/bc_finetune.py --method paper --config paper   # ... with the paper's optimiser settings (15K steps)
     python recipes/bc_finetune.py --data DATASET --base CHECKPOINT --output outputs/finetune_x
-    python recipes/bc_finetune.py --config paper        # the paper's optimiser settings (15K steps)
-    python recipes/bc_finetune.py --trainable health_projector action_queries action_head
+    python recipes/bc_finetune.py --dagger-rounds 0     # the default method without its DAgger rounds
+    python recipes/bc_finetune.py --method paper --trainable health_projector action_queries action_head
     python recipes/bc_finetune.py --execution-noise 0.3   # record the data with DART noise as well
-    python recipes/bc_finetune.py --policy-first --trainable health_projector --healthy-anchored
-    python recipes/bc_finetune.py --dagger-rounds 1 --trainable health_projector --healthy-anchored
-    python recipes/bc_finetune.py --health-residual --trainable health_projector health_residual --healthy-anchored --unclipped-targets
+    python recipes/bc_finetune.py --policy-first --method paper --trainable health_projector --healthy-anchored
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
 one with ``recipes/pretrain.py``'s defaults if it is missing), (2) records the fine-tuning data
@@ -16,13 +16,22 @@ the next run; other ``--episodes-per-cell`` / ``--healthy-per-task`` sizes and a
 their own directory):
 every joint x paper weakness level x task plus healthy episodes, successful ones only
 (``--policy-first``: the base plays each one and the expert demonstrates only where it fails),
-(3) adds a zero-initialised Health Projector to the base and trains only it and the action
-queries (``--trainable`` picks other groups) with L1 chunk BC, resumable from its checkpoints,
-(``--dagger-rounds N``: N times, the last model drives the same plan with the expert labelling
-every frame, and a fresh copy of the base trains on all data so far, in ``<output>/dagger_round_<i>``)
-and (4) evaluates base vs health-conditioned on held-out init states (healthy + ``--eval-joints`` x
-the paper's levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``;
-the frozen base's episodes are played once per base and kept in ``outputs/eval/bc_finetune``).
+(3) adds a zero-initialised Health Projector (and, by the default method, the health-gated
+residual) to the frozen base and trains the method's parameter groups with L1 chunk BC,
+resumable from its checkpoints, (4) runs the method's DAgger rounds: the last model drives the
+same plan with the expert labelling every frame, and a fresh copy of the base trains on all data
+so far, in ``<output>/dagger_round_<i>``, and (5) evaluates base vs health-conditioned on held-out
+init states (healthy + ``--eval-joints`` x the paper's levels) and prints the paper's Table 2
+(tables and heatmaps under ``<output>/evaluation``; the frozen base's episodes are played once per
+base and kept in ``outputs/eval/bc_finetune``).
+
+Methods (``--method``; each of their settings is also a flag that overrides it):
+
+- ``residual-dagger`` (default): the healthy-anchored projector and the health-gated residual on
+  unclipped targets, then two DAgger rounds. Not the paper's; the best measured here (README,
+  "The main job": better than the base pooled, worse at no cell beyond noise; about half an hour).
+- ``paper``: the paper's trainable set, the Health Projector and the action queries, on the
+  expert's data (README: with the shipped base it is worse than the base on this data).
 """
 
 import argparse
@@ -30,6 +39,7 @@ import shutil
 import subprocess
 import sys
 import zlib
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import pandas as pd
@@ -57,6 +67,32 @@ from hvla.rollouts import ExpertEpisodes, ExpertLabelledEpisodes, PolicyFirstEpi
 from hvla.training import TrainConfig, TrainResult, train
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
+
+
+@dataclass(frozen=True)
+class Method:
+    """What fine-tuning trains and on which data; every field is also a flag of the same name."""
+
+    trainable: tuple[str, ...]
+    health_residual: bool
+    healthy_anchored: bool
+    unclipped_targets: bool
+    dagger_rounds: int
+
+
+METHODS: dict[str, Method] = {
+    "residual-dagger": Method(("health_projector", "health_residual"), True, True, True, dagger_rounds=2),
+    "paper": Method(PAPER_TRAINABLE_GROUPS, False, False, False, dagger_rounds=0),
+}
+
+
+def apply_method(args: argparse.Namespace) -> None:
+    """Fill every method setting not given as a flag from ``args.method``."""
+    method = METHODS[args.method]
+    for field in fields(Method):
+        if getattr(args, field.name) is None:
+            setattr(args, field.name, getattr(method, field.name))
+    args.trainable = list(args.trainable)
 
 
 def finetune_plan(episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0) -> list[EpisodeSpec]:
@@ -147,7 +183,8 @@ def differences_beyond_noise(paired: pd.DataFrame, alpha: float = 0.05) -> str:
     ])
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line, with the method's settings filled in where no flag overrides them."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--base", type=Path, default=None, help="health-blind base checkpoint (default: the shipped one)")
     parser.add_argument("--data", type=Path, default=None, help="fine-tuning dataset (default: record one)")
@@ -161,8 +198,9 @@ def main() -> None:
         "--policy-first", action="store_true",
         help="when recording: the base plays each episode and the expert demonstrates only those it fails",
     )
+    parser.add_argument("--method", choices=list(METHODS), default="residual-dagger", help="what trains on which data (above)")
     parser.add_argument(
-        "--dagger-rounds", type=int, default=0,
+        "--dagger-rounds", type=int, default=None,
         help="DAgger: this many rounds of recording the latest model's rollouts with expert labels and retraining on all data",
     )
     parser.add_argument(
@@ -173,14 +211,17 @@ def main() -> None:
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the config's)")
-    parser.add_argument("--trainable", nargs="+", default=list(PAPER_TRAINABLE_GROUPS))
+    parser.add_argument("--trainable", nargs="+", default=None, help="parameter groups to train")
     parser.add_argument(
-        "--unclipped-targets", action="store_true",
+        "--unclipped-targets", action=argparse.BooleanOptionalAction, default=None,
         help="keep action targets beyond the base's q01/q99 beyond [-1, 1] (a weak joint needs larger commands)",
     )
-    parser.add_argument("--healthy-anchored", action="store_true", help="projector f(h) - f(1): healthy input = the base's")
     parser.add_argument(
-        "--health-residual", action="store_true",
+        "--healthy-anchored", action=argparse.BooleanOptionalAction, default=None,
+        help="projector f(h) - f(1): healthy input = the base's",
+    )
+    parser.add_argument(
+        "--health-residual", action=argparse.BooleanOptionalAction, default=None,
         help="add the health-gated residual on the head's chunk (zero when healthy); train it with --trainable health_residual",
     )
     parser.add_argument("--eval-joints", type=int, nargs="*", default=list(range(7)))
@@ -192,11 +233,21 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="torch threads for training")
     parser.add_argument("--logger", default="csv", help="torchrl logger: csv, tensorboard, wandb, ...")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    apply_method(args)
+    if "health_residual" in args.trainable and not args.health_residual:
+        parser.error("--trainable health_residual needs the residual: add --health-residual")
     if not 0.0 <= args.expert_share <= 1.0:
         parser.error(f"--expert-share is a probability, got {args.expert_share}")
     if args.policy_first and args.execution_noise:
         parser.error("--execution-noise perturbs the scripted expert; --policy-first records the base's own episodes")
+    return args
+
+
+def main() -> None:
+    args = parse_args()
+    print(f"method {args.method}: trains {', '.join(args.trainable)}; residual {args.health_residual}, healthy-anchored "
+          f"{args.healthy_anchored}, unclipped targets {args.unclipped_targets}, {args.dagger_rounds} DAgger round(s)")
     torch.set_num_threads(args.threads)
 
     base = args.base or SHIPPED_BASE
@@ -233,6 +284,7 @@ def main() -> None:
         datasets.append(open_training_dataset(labelled))
         report_action_range(base_model, datasets[-1], str(labelled))
         result = fine_tune(base, datasets, train_config, args.output / f"dagger_round_{round_index}", args)
+    print(f"the health-conditioned model: {result.model_dir}")
 
     # Held-out init states (the fine-tuning data starts from 0..24); a fresh evaluation for this
     # model, and the frozen base's episodes from its cache (played once per base and grid).

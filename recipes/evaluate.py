@@ -2,7 +2,7 @@
 
     python recipes/evaluate.py --expert aware                       # the ceiling, the paper's grid
     python recipes/evaluate.py --checkpoint base=checkpoints/base \\
-        --checkpoint ours=outputs/finetune/model --expert aware     # Tables 1-3: base vs ours
+        --checkpoint ours=outputs/finetune/dagger_round_2/model --expert aware   # Tables 1-3: base vs ours
     python recipes/evaluate.py --expert aware --tasks 0 1 --joints 1 3 --episodes 2   # a subset
     python recipes/evaluate.py --expert aware --suites multi onset between           # extra suites
     python recipes/evaluate.py --expert aware --video-cells 0:healthy 0:J1-w0.5       # + mp4s

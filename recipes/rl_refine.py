@@ -6,7 +6,7 @@
     python recipes/rl_refine.py --checkpoint CKPT --output outputs/rl_x --num-envs 8
 
 With no arguments it (1) takes the health-conditioned checkpoint of ``recipes/bc_finetune.py``
-(``outputs/finetune/model``; runs that recipe first if it is missing), (2) evaluates it on a
+(``outputs/finetune/dagger_round_2/model``; runs that recipe first if it is missing), (2) evaluates it on a
 degraded grid (held-out init states 40.., cached in ``<output>/evaluation_before.csv``),
 (3) refines it: every episode draws a task, an init state (0..39) and a health vector (one or two
 joints, weakness uniform in [0.2, 0.95], 10% healthy); one decision is one 8-step chunk; the
@@ -33,7 +33,8 @@ from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.objectives.rl import RefineConfig, refine
 from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 
-BC_CHECKPOINT = Path("outputs/finetune/model")
+#: The final model of ``recipes/bc_finetune.py`` on its defaults (after its two DAgger rounds).
+BC_CHECKPOINT = Path("outputs/finetune/dagger_round_2/model")
 #: Evaluation uses init states from here on; refinement draws from 0..39.
 FIRST_EVAL_INIT_STATE = 40
 
