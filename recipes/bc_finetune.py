@@ -29,7 +29,8 @@ Methods (``--method``; each of their settings is also a flag that overrides it):
 
 - ``residual-dagger`` (default): the healthy-anchored projector and the health-gated residual on
   unclipped targets, then two DAgger rounds. Not the paper's; the best measured here (README,
-  "The main job": better than the base pooled, worse at no cell beyond noise; about half an hour).
+  "The main job": better than the base pooled, worse at no single cell beyond noise; about half an
+  hour).
 - ``paper``: the paper's trainable set, the Health Projector and the action queries, on the
   expert's data (README: with the shipped base it is worse than the base on this data).
 """
