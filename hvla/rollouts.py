@@ -93,7 +93,9 @@ class PolicyEpisodes:
 @dataclass(frozen=True)
 class PolicyFirstEpisodes:
     """The checkpoint plays each episode; where it fails, the expert's episode of the same start
-    replaces it (the rollout says which at ``SOURCE_KEY``).
+    replaces it (the rollout says which at ``SOURCE_KEY``); ``fallback`` (an episode factory,
+    e.g. :class:`ExpertLabelledEpisodes` for DAgger labels only where the policy fails) replaces
+    the expert's demonstration.
 
     Fine-tuning data made this way demonstrates a change of behaviour only where the policy
     needs one and shows the policy's own behaviour where that already succeeds, so fitting it
@@ -104,16 +106,20 @@ class PolicyFirstEpisodes:
     health_aware: bool = True
     image_size: int = 128
     backend: EnvBackend = EnvBackend()
+    fallback: Callable[[], Callable[[EpisodeStart], TensorDictBase]] | None = None
 
     def __call__(self):
         play_policy = PolicyEpisodes(self.checkpoint, self.image_size, self.backend)()
-        play_expert = ExpertEpisodes(self.health_aware, self.image_size, backend=self.backend)()
+        fallback = self.fallback or ExpertEpisodes(self.health_aware, self.image_size, backend=self.backend)
+        play_fallback = fallback()
 
         def run(start: EpisodeStart) -> TensorDictBase:
-            rollout, source = play_policy(start), Source.POLICY
-            if not rollout["next", "success"].any():
-                rollout, source = play_expert(start), Source.SCRIPTED
-            rollout.set(SOURCE_KEY, torch.full(rollout.batch_size, int(source)))
+            rollout = play_policy(start)
+            if rollout["next", "success"].any():
+                return rollout.set(SOURCE_KEY, torch.full(rollout.batch_size, int(Source.POLICY)))
+            rollout = play_fallback(start)
+            if SOURCE_KEY not in rollout.keys():
+                rollout.set(SOURCE_KEY, torch.full(rollout.batch_size, int(Source.SCRIPTED)))
             return rollout
 
         return run

@@ -7,6 +7,7 @@
     python recipes/bc_finetune.py --dagger-rounds 0     # the default method without its DAgger rounds
     python recipes/bc_finetune.py --method paper --trainable health_projector action_queries action_head
     python recipes/bc_finetune.py --execution-noise 0.3   # record the data with DART noise as well
+    python recipes/bc_finetune.py --dagger-policy-first   # DAgger labels only where the model fails alone
     python recipes/bc_finetune.py --policy-first --method paper --trainable health_projector --healthy-anchored
 
 With no arguments it (1) takes the base checkpoint shipped in ``checkpoints/base`` (or pretrains
@@ -136,9 +137,16 @@ def base_evaluation_dir(base: Path, execute_steps: int | None) -> Path:
     return Path("outputs/eval/bc_finetune") / name
 
 
-def expert_labelled_data_root(data: Path, driver: Path, expert_share: float) -> Path:
+def expert_labelled_data_root(data: Path, driver: Path, expert_share: float, policy_first: bool = False) -> Path:
     """Where the DAgger rollouts of ``driver`` over ``data``'s plan are cached (one per driver's weights)."""
-    return Path("outputs/data") / f"{data.name}_dagger{expert_share:g}_{weights_checksum(driver):08x}"
+    kind = "dagger_policy_first" if policy_first else "dagger"
+    return Path("outputs/data") / f"{data.name}_{kind}{expert_share:g}_{weights_checksum(driver):08x}"
+
+
+def dagger_episodes(driver: Path, expert_share: float, policy_first: bool) -> ExpertLabelledEpisodes | PolicyFirstEpisodes:
+    """DAgger rollouts of ``driver`` labelled by the expert (``policy_first``: only where it fails alone)."""
+    labelled = ExpertLabelledEpisodes(driver, expert_share)
+    return PolicyFirstEpisodes(driver, fallback=labelled) if policy_first else labelled
 
 
 def check_fits(model: HealthConditionedVLA, dataset) -> None:
@@ -207,6 +215,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--expert-share", type=float, default=0.5,
         help="DAgger: probability that a chunk of a recorded rollout is executed from the expert instead of the model",
+    )
+    parser.add_argument(
+        "--dagger-policy-first", action="store_true",
+        help="DAgger: keep the model's own episode where it succeeds alone; expert labels only where it fails",
     )
     parser.add_argument("--output", type=Path, default=Path("outputs/finetune"))
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
@@ -277,9 +289,9 @@ def main() -> None:
         # Successful episodes only: after a failure the expert's waypoint schedule may have
         # moved on (it advances on time-outs) while the bowl was never grasped.
         labelled = ensure_dataset(
-            expert_labelled_data_root(data, result.model_dir, args.expert_share),
+            expert_labelled_data_root(data, result.model_dir, args.expert_share, args.dagger_policy_first),
             finetune_plan(args.episodes_per_cell, args.healthy_per_task),
-            ExpertLabelledEpisodes(result.model_dir, args.expert_share),
+            dagger_episodes(result.model_dir, args.expert_share, args.dagger_policy_first),
             workers=args.workers,
         )
         datasets.append(open_training_dataset(labelled))

@@ -181,3 +181,14 @@ def test_expert_labelled_episodes_execute_whole_chunks_and_record_the_experts_la
     assert read_episode_metadata(config.root)["source"].tolist() == ["expert_labelled"]
     with pytest.raises(ValueError, match="expert_share is a probability"):
         ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=1.5)
+
+
+def test_policy_first_expert_labelled_episodes_label_only_where_the_policy_fails():
+    solved = EpisodeSpec.make(0, 40, np.ones(7))  # the shipped base solves it
+    hovered = EpisodeSpec.make(0, 30, health_from_weakness(1, 0.3))  # the base fails it, the expert does not
+    run = PolicyFirstEpisodes(SHIPPED_BASE, fallback=ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=0.5))()
+    kept, labelled = run(solved), run(hovered)
+    assert torch.equal(kept["action"], PolicyEpisodes(SHIPPED_BASE)()(solved)["action"])
+    assert (kept[SOURCE_KEY] == Source.POLICY).all() and EXECUTED_ACTION_KEY not in kept.keys()
+    assert torch.equal(labelled["action"], ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=0.5)()(hovered)["action"])
+    assert (labelled[SOURCE_KEY] == Source.EXPERT_LABELLED).all()
