@@ -169,6 +169,9 @@ def test_paired_differences_pair_the_same_episodes():
     assert wrist.p_value == pytest.approx(2 / 2**6)
     pooled = table.loc[DEGRADED_POOL]  # J5 and J3, not the healthy pairs nor the unpaired episode
     assert (pooled.pairs, pooled.only_model, pooled.only_baseline) == (12, 2, 6)
+    by_joint = paired_differences(pd.concat([base, ours]), "ours", "base", by_joint=True).set_index("condition")
+    assert list(by_joint.index) == ["healthy", "J5-w0.9", "J3-w0.3", "J5 (all levels)", "J3 (all levels)", DEGRADED_POOL]
+    assert by_joint.loc["J5 (all levels)"].equals(wrist) and by_joint.loc[DEGRADED_POOL].equals(pooled)
     with pytest.raises(ValueError, match="share no"):
         paired_differences(base, "ours", "base")
 

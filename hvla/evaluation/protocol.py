@@ -183,7 +183,7 @@ def write_report(
         written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison")
         for model in models[1:]:
             path = tables / f"paired_{model}_vs_{models[0]}.csv"
-            paired_differences(records, model, models[0]).to_csv(path, index=False)
+            paired_differences(records, model, models[0], by_joint=True).to_csv(path, index=False)
             written.append(path)
     conditions = condition_order(records)
     paper = {Condition().name} | {Condition.single(j, w).name for j in joints for w in levels}

@@ -67,10 +67,13 @@ def mcnemar_exact_p(only_model: int, only_baseline: int) -> float:
 DEGRADED_POOL = "degraded (all)"
 
 
-def paired_differences(records: pd.DataFrame, model: str, baseline: str, healthy: str = "healthy") -> pd.DataFrame:
+def paired_differences(
+    records: pd.DataFrame, model: str, baseline: str, healthy: str = "healthy", by_joint: bool = False
+) -> pd.DataFrame:
     """Per condition (and pooled over every degraded one), ``model`` against ``baseline`` on the
     episodes both played (same task, condition and episode index, so the same init state and
-    seed): pairs, each one's successes, the pairs only one of them won, and the exact McNemar p."""
+    seed): pairs, each one's successes, the pairs only one of them won, and the exact McNemar p.
+    ``by_joint``: also pooled over each single joint's levels (rows ``"J<j> (all levels)"``)."""
     keys = ["task", "condition", "episode"]
     outcome = {name: records[records["model"] == name].set_index(keys)["success"].astype(bool) for name in (model, baseline)}
     pairs = pd.concat([outcome[model].rename("model"), outcome[baseline].rename("baseline")], axis=1, join="inner")
@@ -78,8 +81,10 @@ def paired_differences(records: pd.DataFrame, model: str, baseline: str, healthy
         raise ValueError(f"{model!r} and {baseline!r} share no (task, condition, episode): nothing to pair")
     pairs = pairs.reset_index()
     pooled = pairs[pairs["condition"] != healthy].assign(condition=DEGRADED_POOL)
+    joint = pairs["condition"].str.extract(r"^(J\d)-w[\d.]+$", expand=False)
+    per_joint = pairs[joint.notna()].assign(condition=joint.dropna() + " (all levels)") if by_joint else pairs.iloc[:0]
     rows = []
-    for condition, group in pd.concat([pairs, pooled]).groupby("condition", sort=False):
+    for condition, group in pd.concat([pairs, per_joint, pooled]).groupby("condition", sort=False):
         only_model = int((group["model"] & ~group["baseline"]).sum())
         only_baseline = int((group["baseline"] & ~group["model"]).sum())
         rows.append({
