@@ -94,8 +94,8 @@ class PolicyEpisodes:
 class PolicyFirstEpisodes:
     """The checkpoint plays each episode; where it fails, the expert's episode of the same start
     replaces it (the rollout says which at ``SOURCE_KEY``); ``fallback`` (an episode factory,
-    e.g. :class:`ExpertLabelledEpisodes` for DAgger labels only where the policy fails) replaces
-    the expert's demonstration.
+    e.g. :class:`ExpertLabelledEpisodes` for DAgger labels only where the policy fails, or a
+    health-blind ``ExpertEpisodes``) replaces the health-aware expert's demonstration.
 
     Fine-tuning data made this way demonstrates a change of behaviour only where the policy
     needs one and shows the policy's own behaviour where that already succeeds, so fitting it
@@ -103,14 +103,13 @@ class PolicyFirstEpisodes:
     """
 
     checkpoint: Path
-    health_aware: bool = True
     image_size: int = 128
     backend: EnvBackend = EnvBackend()
     fallback: Callable[[], Callable[[EpisodeStart], TensorDictBase]] | None = None
 
     def __call__(self):
         play_policy = PolicyEpisodes(self.checkpoint, self.image_size, self.backend)()
-        fallback = self.fallback or ExpertEpisodes(self.health_aware, self.image_size, backend=self.backend)
+        fallback = self.fallback or ExpertEpisodes(image_size=self.image_size, backend=self.backend)
         play_fallback = fallback()
 
         def run(start: EpisodeStart) -> TensorDictBase:

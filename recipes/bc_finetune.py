@@ -213,8 +213,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="DAgger: this many rounds of recording the latest model's rollouts with expert labels and retraining on all data",
     )
     parser.add_argument(
-        "--expert-share", type=float, default=0.5,
-        help="DAgger: probability that a chunk of a recorded rollout is executed from the expert instead of the model",
+        "--expert-share", type=float, default=None,
+        help="DAgger: probability that a chunk of a recorded rollout is executed from the expert instead of the model (default 0.5)",
     )
     parser.add_argument(
         "--dagger-policy-first", action="store_true",
@@ -250,6 +250,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     apply_method(args)
     if "health_residual" in args.trainable and not args.health_residual:
         parser.error("--trainable health_residual needs the residual: add --health-residual")
+    if args.dagger_rounds == 0 and (args.expert_share is not None or args.dagger_policy_first):
+        parser.error("--expert-share and --dagger-policy-first set DAgger rounds: add --dagger-rounds N (N >= 1)")
+    if args.expert_share is None:
+        args.expert_share = 0.5
     if not 0.0 <= args.expert_share <= 1.0:
         parser.error(f"--expert-share is a probability, got {args.expert_share}")
     if args.policy_first and args.execution_noise:

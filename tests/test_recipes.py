@@ -43,3 +43,12 @@ def test_bc_finetune_refuses_training_a_residual_it_does_not_have(capsys):
     with pytest.raises(SystemExit):
         load_recipe("bc_finetune").parse_args(["--no-health-residual"])
     assert "--trainable health_residual needs the residual" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("dagger_flags", [["--dagger-policy-first"], ["--expert-share", "0.8"]])
+def test_bc_finetune_refuses_dagger_settings_without_dagger_rounds(capsys, dagger_flags):
+    with pytest.raises(SystemExit):
+        load_recipe("bc_finetune").parse_args(["--method", "paper", *dagger_flags])
+    assert "set DAgger rounds" in capsys.readouterr().err
+    args = load_recipe("bc_finetune").parse_args(dagger_flags)
+    assert args.dagger_rounds == 2 and 0.0 <= args.expert_share <= 1.0
