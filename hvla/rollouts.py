@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker, TransformedEnv
 
-from hvla.data.features import SOURCE_KEY, Source
+from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise
 from hvla.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import ACTION_KEY, CAMERAS
@@ -124,9 +124,6 @@ class PolicyFirstEpisodes:
         return run
 
 
-#: In an expert-labelled rollout: the action the env executed (``action`` holds the expert's label;
-#: recording keeps only the label).
-EXECUTED_ACTION_KEY = "executed_action"
 #: Where the driver puts the expert's label during the rollout (moved to ``action`` afterwards).
 EXPERT_ACTION_KEY = "expert_action"
 

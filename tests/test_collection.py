@@ -10,12 +10,13 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
-from hvla.data.features import SOURCE_KEY
+from hvla.data.features import ACTION_EXECUTED, EXECUTED_ACTION_KEY, SOURCE_KEY
 from hvla.data.collection import (
     LOG_NAME,
     EpisodeSpec,
     collect,
     completed_specs,
+    ensure_dataset,
     grid_plan,
     healthy_plan,
     paper_plan,
@@ -26,7 +27,6 @@ from hvla.envs import DegradedArmEnv, ExecutionNoise
 from hvla.expert import ExpertPolicy
 from hvla.health import health_from_weakness
 from hvla.rollouts import (
-    EXECUTED_ACTION_KEY,
     ExpertEpisodes,
     ExpertLabelledEpisodes,
     PolicyEpisodes,
@@ -80,6 +80,23 @@ def test_collection_resumes_without_duplicates(tmp_path):
     assert episodes["task_id"].tolist() == [2, 8]
     assert episodes["degraded_joint"].tolist() == [-1, 0]
     assert episodes["success"].all()
+
+
+def test_a_complete_dataset_of_older_features_is_read_not_reopened(tmp_path):
+    root = tmp_path / "data"
+    plan = [EpisodeSpec.make(2, 0, np.ones(7))]
+    ensure_dataset(root, plan, ExpertEpisodes())
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    del info["features"][ACTION_EXECUTED]  # as recorded before that feature existed
+    info_path.write_text(json.dumps(info))
+
+    def never_called():
+        raise AssertionError("a complete dataset must not be played again")
+
+    assert ensure_dataset(root, plan, never_called) == root
+    with pytest.raises(ValueError, match=r"features \['action_executed'\] differ"):
+        ensure_dataset(root, [*plan, EpisodeSpec.make(3, 0, np.ones(7))], ExpertEpisodes())
 
 
 def test_execution_noise_perturbs_the_executed_action_only():

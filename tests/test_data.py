@@ -23,6 +23,7 @@ from hvla.data import (
     open_training_dataset,
     read_episode_metadata,
 )
+from hvla.data.features import ACTION_EXECUTED, EXECUTED_ACTION_KEY
 from hvla.keys import CHUNK_SIZE
 
 SIZE = 32
@@ -93,6 +94,28 @@ def test_action_chunks_are_padded_at_true_episode_ends(recorded):
             original = rollout["observation", "image", "agentview"][step] / 255
             assert (image - original).abs().mean() < 0.05  # lossy video, but the same picture
             index += 1
+
+
+def test_chunk_targets_stop_after_a_frame_the_env_did_not_execute(tmp_path):
+    # A DAgger rollout: the expert's labels are recorded, the policy drove steps 3-5 (a different action).
+    rollout = make_rollout(12, seed=3)
+    executed = rollout["action"].clone()
+    executed[3:6] += 0.5
+    rollout[EXECUTED_ACTION_KEY] = executed
+    plain = make_rollout(12, seed=4)
+    record(tmp_path / "dataset", [rollout, plain], use_videos=False)
+    dataset = open_training_dataset(tmp_path / "dataset")
+    assert [bool(flag) for flag in dataset.hf_dataset["action_executed"][:12]] == [step not in (3, 4, 5) for step in range(12)]
+    for step in range(12):
+        item = dataset[step]
+        assert ACTION_EXECUTED not in item
+        future = [step + k for k in range(CHUNK_SIZE)]
+        # Step k of the target is kept while steps 0..k-1 were executed as recorded (step 0 always).
+        kept = [k == 0 or all(t < 12 and t not in (3, 4, 5) for t in future[:k]) for k in range(CHUNK_SIZE)]
+        assert item["action_is_pad"].tolist() == [t >= 12 or not keep for t, keep in zip(future, kept)]
+        torch.testing.assert_close(item["action"], rollout["action"][[min(t, 11) for t in future]])
+    # Episodes without a separate executed action keep every step of their chunks.
+    assert not any(dataset[12 + step]["action_is_pad"][: 12 - step].any() for step in range(12))
 
 
 def test_image_mode_stores_exact_pixels(tmp_path):

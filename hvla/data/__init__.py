@@ -6,13 +6,16 @@ Features of a recorded frame (cameras are stored (H, W, 3), read back as float C
 per-frame constant episode metadata: ``meta.task_id``, ``meta.init_state_id``,
 ``meta.init_health`` (7, health at the first step), ``meta.degraded_joint`` (0..6,
 ``HEALTHY`` = -1, ``SEVERAL_JOINTS`` = -2), ``meta.weakness``, ``meta.source`` (``Source``:
-0 scripted, 1 teleop, 2 policy) and ``meta.success``.
+0 scripted, 1 teleop, 2 policy, 3 expert-labelled) and ``meta.success``; per frame,
+``action_executed`` (False where a DAgger rollout's policy chose the executed action: chunk
+targets of ``open_training_dataset`` stop before such a step).
 
 ``meta/stats.json`` holds exact quantiles for state, health and action (see ``hvla.data.stats``).
 """
 
 from hvla.data.configuration import DEFAULT_REPO_ID, RecordingConfig
 from hvla.data.features import (
+    ACTION_EXECUTED,
     CAMERA_FEATURES,
     HEALTHY,
     OBS_HEALTH,
@@ -25,6 +28,7 @@ from hvla.data.reading import (
     POLICY_FEATURES,
     batch_to_tensordict,
     make_dataloader,
+    TrainingDataset,
     open_training_dataset,
     read_episode_metadata,
 )
@@ -37,6 +41,7 @@ from hvla.data.stats import (
 from hvla.data.writer import EpisodeWriter
 
 __all__ = [
+    "ACTION_EXECUTED",
     "CAMERA_FEATURES",
     "DEFAULT_REPO_ID",
     "HEALTHY",
@@ -44,6 +49,7 @@ __all__ = [
     "POLICY_FEATURES",
     "QUANTILE_FEATURES",
     "SEVERAL_JOINTS",
+    "TrainingDataset",
     "batch_to_tensordict",
     "EpisodeMetadata",
     "EpisodeWriter",

@@ -184,7 +184,10 @@ def ensure_dataset(
     keep_only_successful: bool = True,
     workers: int = 1,
 ) -> Path:
-    """The dataset at ``root`` with every spec recorded: collects what is missing (a no-op when complete)."""
+    """The dataset at ``root`` with every spec recorded: collects what is missing (a no-op when complete:
+    a complete dataset of an older hvla's features is read, not reopened for writing)."""
+    if set(specs) <= completed_specs(root):
+        return Path(root)
     with EpisodeWriter(RecordingConfig(root=Path(root), keep_only_successful=keep_only_successful)) as writer:
         collect(specs, writer, factory, source, workers)
     return Path(root)

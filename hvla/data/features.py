@@ -39,6 +39,13 @@ STEP_KEYS: dict[str, NestedKey] = {
     ACTION: ACTION_KEY,
 }
 SUCCESS_KEY: NestedKey = ("next", "success")
+#: In a rollout whose recorded ``action`` is a label the env did not necessarily execute (DAgger):
+#: the action it executed.
+EXECUTED_ACTION_KEY: NestedKey = "executed_action"
+#: Per frame: whether the env executed the recorded action; False in the expert-labelled (DAgger)
+#: frames the policy drove (DART noise on the expert's own execution does not count). A chunk
+#: target is the expert's own plan only up to the first such frame.
+ACTION_EXECUTED = "action_executed"
 
 META_TASK_ID = "meta.task_id"
 META_INIT_STATE_ID = "meta.init_state_id"
@@ -123,6 +130,7 @@ def dataset_features(image_size: tuple[int, int], use_videos: bool) -> dict[str,
         META_WEAKNESS: vector("float32"),
         META_SOURCE: vector("int64"),
         META_SUCCESS: vector("bool"),
+        ACTION_EXECUTED: vector("bool"),
     }
 
 
@@ -167,6 +175,7 @@ def episode_frames(
         name: np.array(value, dtype=features[name]["dtype"]).reshape(features[name]["shape"])
         for name, value in constants.items()
     }
+    columns[ACTION_EXECUTED] = _executed_column(rollout, columns[ACTION])
     tasks = _instructions(rollout)
     return [
         {**{name: column[step] for name, column in columns.items()}, **constants, "task": tasks[step]}
@@ -193,6 +202,14 @@ def _step_column(rollout: TensorDictBase, name: str, feature: dict) -> np.ndarra
             f"got {array.dtype} with per-step shape {array.shape[1:]}"
         )
     return np.ascontiguousarray(array.transpose(0, 2, 3, 1)) if is_image else array
+
+
+def _executed_column(rollout: TensorDictBase, actions: np.ndarray) -> np.ndarray:
+    """Per step (T, 1): whether the executed action is the recorded one (always, without ``EXECUTED_ACTION_KEY``)."""
+    executed = rollout.get(EXECUTED_ACTION_KEY, None)
+    if executed is None:
+        return np.ones((len(actions), 1), dtype=bool)
+    return (executed.detach().cpu().numpy() == actions).all(-1, keepdims=True)
 
 
 def _instructions(rollout: TensorDictBase) -> list[str]:

@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader
 
 from hvla.data.configuration import DEFAULT_REPO_ID
 from hvla.data.features import (
+    ACTION_EXECUTED,
     CAMERA_FEATURES,
     META_DEGRADED_JOINT,
     META_INIT_HEALTH,
@@ -47,7 +48,7 @@ _EPISODE_COLUMNS: dict[str, str] = {
 
 def open_training_dataset(
     root: str | Path, chunk_size: int = CHUNK_SIZE, repo_id: str = DEFAULT_REPO_ID, **dataset_kwargs: Any
-) -> LeRobotDataset:
+) -> "TrainingDataset":
     """A local dataset whose items carry ``action`` (chunk_size, 7) and ``action_is_pad``.
 
     Chunks are padded at the true episode end: LeRobot repeats the last action there and sets
@@ -57,8 +58,36 @@ def open_training_dataset(
     missing = [name for name in POLICY_FEATURES if name not in info.features]
     if missing:
         raise ValueError(f"dataset at {root} lacks {missing}, needed by a health-conditioned policy")
-    delta_timestamps = {ACTION: [step / info.fps for step in range(chunk_size)]}
-    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta_timestamps, **dataset_kwargs)
+    window = [step / info.fps for step in range(chunk_size)]
+    delta_timestamps = {ACTION: window}
+    if ACTION_EXECUTED in info.features:
+        delta_timestamps[ACTION_EXECUTED] = window
+    return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, **dataset_kwargs)
+
+
+class TrainingDataset(LeRobotDataset):
+    """LeRobot's dataset, with ``action_is_pad`` also set past the first step of a chunk target
+    that the env did not execute (``action_executed`` False: a DAgger frame the policy drove).
+
+    There the recorded actions are the expert's reactions to states the policy's own actions
+    led to, not a plan the expert would carry out from the chunk's first frame: fitting them as
+    one open-loop chunk teaches the policy to repeat a correction for 8 steps. The first step
+    (the expert's action at that state, DAgger's label) is always a target. Datasets recorded
+    before ``action_executed`` existed keep every step.
+    """
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = super().__getitem__(index)
+        executed = item.pop(ACTION_EXECUTED, None)
+        item.pop(f"{ACTION_EXECUTED}_is_pad", None)
+        if executed is not None:
+            item[ACTION_IS_PAD_KEY] = item[ACTION_IS_PAD_KEY] | ~executed_prefix(executed.reshape(-1).to(torch.bool))
+        return item
+
+
+def executed_prefix(executed: torch.Tensor) -> torch.Tensor:
+    """Chunk steps (C,) whose earlier steps were all executed as recorded: the target's consistent prefix."""
+    return torch.cat([executed.new_ones(1), executed[:-1].long().cumprod(0).bool()])
 
 
 def make_dataloader(

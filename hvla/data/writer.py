@@ -109,7 +109,7 @@ def _check_matches(root: Path, features: dict[str, dict], fps: int) -> None:
     }
     wanted = {name: (feature["dtype"], tuple(feature["shape"])) for name, feature in features.items()}
     differing = sorted(name for name in stored.keys() | wanted.keys() if stored.get(name) != wanted.get(name))
-    problems = [f"features {differing} differ"] if differing else []
+    problems = [f"features {differing} differ (recorded by another version of hvla?)"] if differing else []
     if info.fps != fps:
         problems.append(f"it holds {info.fps} fps data, this writer records {fps} fps")
     if problems:
