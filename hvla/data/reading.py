@@ -66,8 +66,8 @@ def open_training_dataset(
 
 
 class TrainingDataset(LeRobotDataset):
-    """LeRobot's dataset, with ``action_is_pad`` also set past the first step of a chunk target
-    that the env did not execute (``action_executed`` False: a DAgger frame the policy drove).
+    """LeRobot's dataset, with ``action_is_pad`` also set on every chunk step after the first one
+    the env did not execute as recorded (``action_executed`` False: a DAgger frame the policy drove).
 
     There the recorded actions are the expert's reactions to states the policy's own actions
     led to, not a plan the expert would carry out from the chunk's first frame: fitting them as
