@@ -49,7 +49,7 @@ import torch
 from torch.utils.data import ConcatDataset
 
 import hvla  # noqa: F401  (headless rendering)
-from hvla.data import ACTION_EXECUTED, open_training_dataset
+from hvla.data import open_training_dataset
 from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy_plan, with_execution_noise
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.expert import expert_version
@@ -299,11 +299,6 @@ def main() -> None:
             workers=args.workers,
         )
         datasets.append(open_training_dataset(labelled))
-        if ACTION_EXECUTED not in datasets[-1].meta.features:
-            raise ValueError(
-                f"{labelled} was recorded before hvla stored which frames the policy drove ({ACTION_EXECUTED}); "
-                "its chunk targets would repeat the expert's corrections: move it away to record it again"
-            )
         report_action_range(base_model, datasets[-1], str(labelled))
         result = fine_tune(base, datasets, train_config, args.output / f"dagger_round_{round_index}", args)
     print(f"the health-conditioned model: {result.model_dir}")

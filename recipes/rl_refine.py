@@ -71,6 +71,21 @@ def print_projection(history: list[dict[str, float]], run: RefineConfig, target:
     )
 
 
+def training_summary(history: list[dict[str, float]]) -> str:
+    """The exploring policy's success in the first and second half of the run, the log-std at its
+    ends and the median over iterations of the approximate KL (iterations without an update skipped)."""
+    half = len(history) // 2
+
+    def success(records: list[dict[str, float]]) -> float:
+        return 100 * sum(r["success_rate"] * r["episodes"] for r in records) / max(1, sum(r["episodes"] for r in records))
+
+    kl = pd.Series([r["kl_approx"] for r in history if "kl_approx" in r], dtype=float)
+    return (
+        f"training success {success(history[:half]):.1f}% (first half) -> {success(history[half:]):.1f}% (second half); "
+        f"log-std {history[0]['log_std']:.2f} -> {history[-1]['log_std']:.2f}; median approximate KL {kl.median():.3f}"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path, default=None, help=f"health-conditioned BC checkpoint (default: {BC_CHECKPOINT})")
@@ -132,6 +147,7 @@ def main() -> None:
     result = refine(policy, config, args.output, trainable=args.trainable, logger_type=args.logger)
     last = result.history[-1]
     print(f"refined {result.iterations} iterations; last training success rate {100 * last['success_rate']:.1f}%; model in {result.model_dir}")
+    print(training_summary(result.history))
 
     if evaluating:
         records = evaluate_models([CheckpointAgent(checkpoint, "bc"), CheckpointAgent(result.model_dir, "rl")], args)

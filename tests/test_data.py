@@ -1,5 +1,6 @@
 """Recording rollouts as LeRobot v3 datasets and reading them back (hvla.data)."""
 
+import json
 import os
 
 os.environ["HF_HUB_OFFLINE"] = "1"  # before huggingface_hub is imported: nothing may reach the hub
@@ -116,6 +117,19 @@ def test_chunk_targets_stop_after_a_frame_the_env_did_not_execute(tmp_path):
         torch.testing.assert_close(item["action"], rollout["action"][[min(t, 11) for t in future]])
     # Episodes without a separate executed action keep every step of their chunks.
     assert not any(dataset[12 + step]["action_is_pad"][: 12 - step].any() for step in range(12))
+
+
+def test_dagger_episodes_recorded_without_the_executed_flag_are_refused(tmp_path):
+    root = tmp_path / "dataset"
+    labelled = EpisodeMetadata(task_id=0, init_state_id=0, source=Source.EXPERT_LABELLED, degraded_joint=2, weakness=0.5)
+    record(root, [make_rollout(6, seed=5)], metadata=labelled, use_videos=False)
+    open_training_dataset(root)
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    del info["features"][ACTION_EXECUTED]  # as recorded before that feature existed
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="DAgger episodes recorded before"):
+        open_training_dataset(root)
 
 
 def test_image_mode_stores_exact_pixels(tmp_path):

@@ -51,4 +51,4 @@ def test_bc_finetune_refuses_dagger_settings_without_dagger_rounds(capsys, dagge
         load_recipe("bc_finetune").parse_args(["--method", "paper", *dagger_flags])
     assert "set DAgger rounds" in capsys.readouterr().err
     args = load_recipe("bc_finetune").parse_args(dagger_flags)
-    assert args.dagger_rounds == 2 and 0.0 <= args.expert_share <= 1.0
+    assert args.dagger_rounds == 2 and args.expert_share == (0.8 if "--expert-share" in dagger_flags else 0.5)

@@ -26,9 +26,9 @@ from hvla.data.features import (
 )
 from hvla.data.reading import (
     POLICY_FEATURES,
+    TrainingDataset,
     batch_to_tensordict,
     make_dataloader,
-    TrainingDataset,
     open_training_dataset,
     read_episode_metadata,
 )

@@ -52,7 +52,8 @@ def open_training_dataset(
     """A local dataset whose items carry ``action`` (chunk_size, 7) and ``action_is_pad``.
 
     Chunks are padded at the true episode end: LeRobot repeats the last action there and sets
-    ``action_is_pad``. Raises ValueError when a feature of ``POLICY_FEATURES`` is missing.
+    ``action_is_pad``. Raises ValueError when a feature of ``POLICY_FEATURES`` is missing, or
+    for expert-labelled episodes recorded without ``action_executed`` (see ``TrainingDataset``).
     """
     info = load_info(_dataset_root(root))
     missing = [name for name in POLICY_FEATURES if name not in info.features]
@@ -62,6 +63,11 @@ def open_training_dataset(
     delta_timestamps = {ACTION: window}
     if ACTION_EXECUTED in info.features:
         delta_timestamps[ACTION_EXECUTED] = window
+    elif META_SOURCE in info.features and (read_episode_metadata(root)["source"] == Source.EXPERT_LABELLED.name.lower()).any():
+        raise ValueError(
+            f"{root} holds DAgger episodes recorded before hvla stored which frames the policy drove ({ACTION_EXECUTED}); "
+            "their chunk targets would repeat the expert's corrections: move the dataset away to record it again"
+        )
     return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, **dataset_kwargs)
 
 
