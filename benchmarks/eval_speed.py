@@ -23,7 +23,7 @@ from pathlib import Path
 import hvla  # noqa: F401  (headless rendering)
 import torch
 from hvla.envs import MAX_EPISODE_STEPS
-from hvla.evaluation import CheckpointAgent, Condition, ExpertAgent, evaluate, grid_episodes, make_backend
+from hvla.evaluation import CheckpointAgent, Condition, ExpertAgent, evaluate, grid_episodes, make_executor
 from hvla.modules import HealthConditionedVLA, HealthVLAConfig
 
 PAPER_EPISODES = 2900
@@ -47,28 +47,28 @@ def main() -> None:
         print(f"{len(episodes)} episodes per agent ({len(args.tasks)} tasks x {len(conditions)} conditions x "
               f"{args.episodes}), {os.cpu_count()} cores, load average before: {os.getloadavg()[0]:.1f}")
         print()
-        print("| agent | backend | workers | episodes | env steps | episodes/s | env steps/s | CPU ms/step "
+        print("| agent | executor | workers | episodes | env steps | episodes/s | env steps/s | CPU ms/step "
               "| paper protocol at this rate | on idle cores (CPU time) | worst case on idle cores |")
         print("|---|---|---|---|---|---|---|---|---|---|---|")
-        for backend_name, workers in (("inline", 1), ("process", args.workers)):
-            backend = make_backend(backend_name, workers, scratch)
+        for executor_name, workers in (("inline", 1), ("process", args.workers)):
+            executor = make_executor(executor_name, workers, scratch)
             try:
                 for agent in agents:
                     warm_up = grid_episodes([Condition()], args.tasks[:1], workers, run_seed=1)
-                    warm_out = scratch / f"warm-{backend_name}"
-                    evaluate([agent], warm_up, warm_out, backend, MAX_EPISODE_STEPS, 1, progress=False)
+                    warm_out = scratch / f"warm-{executor_name}"
+                    evaluate([agent], warm_up, warm_out, executor, MAX_EPISODE_STEPS, 1, progress=False)
                     (stats,) = evaluate(
-                        [agent], episodes, scratch / f"run-{backend_name}", backend, MAX_EPISODE_STEPS,
+                        [agent], episodes, scratch / f"run-{executor_name}", executor, MAX_EPISODE_STEPS,
                         args.episodes_per_job, progress=False,
                     )
                     cpu_per_step = stats.cpu_s / stats.env_steps
                     worst_idle = PAPER_EPISODES * MAX_EPISODE_STEPS * cpu_per_step / workers
-                    print(f"| {agent.name} | {backend_name} | {workers} | {stats.episodes} | {stats.env_steps} "
+                    print(f"| {agent.name} | {executor_name} | {workers} | {stats.episodes} | {stats.env_steps} "
                           f"| {stats.episodes_per_s:.2f} | {stats.env_steps_per_s:.0f} | {1000 * cpu_per_step:.2f} "
                           f"| {PAPER_EPISODES / stats.episodes_per_s / 60:.1f} min "
                           f"| {stats.idle_machine_s(PAPER_EPISODES, workers) / 60:.1f} min | {worst_idle / 60:.1f} min |")
             finally:
-                backend.close()
+                executor.close()
     print()
     print(f"load average after: {os.getloadavg()[0]:.1f}")
 

@@ -52,7 +52,7 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.data import open_training_dataset
 from hvla.data.collection import EpisodeSpec, ensure_dataset, grid_plan, healthy_plan, with_execution_noise
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
-from hvla.expert import expert_version
+from hvla.agents.expert import expert_version
 from hvla.evaluation import (
     DEGRADED_POOL,
     CheckpointAgent,
@@ -65,8 +65,8 @@ from hvla.evaluation import (
 )
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.objectives import out_of_range_targets
-from hvla.rollouts import ExpertEpisodes, ExpertLabelledEpisodes, PolicyFirstEpisodes
-from hvla.training import TrainConfig, TrainResult, train
+from hvla.agents.episodes import ExpertEpisodes, ExpertLabelledEpisodes, PolicyFirstEpisodes
+from hvla.trainers.bc import TrainConfig, TrainResult, train
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 

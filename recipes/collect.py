@@ -24,7 +24,7 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.data import EpisodeWriter, RecordingConfig, Source
 from hvla.data.collection import EpisodeSpec, collect, grid_plan, healthy_plan, paper_plan, random_plan, with_execution_noise
 from hvla.envs import EnvBackend
-from hvla.rollouts import ExpertEpisodes, PolicyEpisodes
+from hvla.agents.episodes import ExpertEpisodes, PolicyEpisodes
 
 
 def build_plan(args: argparse.Namespace) -> list[EpisodeSpec]:
@@ -60,16 +60,16 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     EnvBackend.add_arguments(parser)
     args = parser.parse_args()
-    env_backend = EnvBackend.from_args(args)
+    backend = EnvBackend.from_args(args)
     if args.policy is not None and args.execution_noise:
         parser.error("--execution-noise perturbs the scripted expert's execution; it does not apply to --policy")
     # A `kill` (SIGTERM) unwinds like Ctrl-C, so the writer still finalizes the dataset.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
     if args.policy is not None:
-        factory, source = PolicyEpisodes(args.policy, args.image_size, env_backend), Source.POLICY
+        factory, source = PolicyEpisodes(args.policy, args.image_size, backend), Source.POLICY
     else:
-        factory, source = ExpertEpisodes(not args.health_blind, args.image_size, backend=env_backend), Source.SCRIPTED
+        factory, source = ExpertEpisodes(not args.health_blind, args.image_size, backend=backend), Source.SCRIPTED
     config = RecordingConfig(
         root=args.root,
         image_size=(args.image_size, args.image_size),

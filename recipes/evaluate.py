@@ -19,7 +19,7 @@ until each --onset-steps step, then one joint at each --levels). Records go to
 ``<out>/episodes.csv``: re-running the same command plays only what is missing; adding a
 --checkpoint adds its episodes to the same tables. The first model (or --baseline) is the one
 the others are compared to (bold where better). ``--backend`` picks the simulator (ours, or
-LIBERO with the ``libero`` extra); ``--executor`` where episodes run (hvla/evaluation/backends.py).
+LIBERO with the ``libero`` extra); ``--executor`` where episodes run (hvla/evaluation/executors.py).
 """
 
 import argparse
@@ -30,7 +30,7 @@ from pathlib import Path
 import hvla  # noqa: F401  (headless rendering)
 from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, PAPER_WEAKNESS_LEVELS, EnvBackend
 from hvla.evaluation import (
-    BACKENDS,
+    EXECUTORS,
     BETWEEN_LEVELS,
     RECORDS_FILE,
     SUITES,
@@ -38,7 +38,7 @@ from hvla.evaluation import (
     between_conditions,
     evaluate,
     grid_episodes,
-    make_backend,
+    make_executor,
     multi_joint_conditions,
     onset_conditions,
     paper_conditions,
@@ -79,7 +79,7 @@ def parse_args() -> argparse.Namespace:
     add("--seed", type=int, default=0)
     add = parser.add_argument_group("running").add_argument
     add("--out", type=Path, default=Path("outputs/eval"))
-    add("--executor", choices=BACKENDS, default="process", help="where episodes run")
+    add("--executor", choices=EXECUTORS, default="process", help="where episodes run")
     EnvBackend.add_arguments(parser.add_argument_group("the simulator"))
     add("--workers", type=int, default=os.cpu_count(), help="jobs in parallel (default: one per core)")
     add("--episodes-per-job", type=int, default=8)
@@ -130,19 +130,19 @@ def run(args: argparse.Namespace, agents: list, conditions: list) -> None:
           f"{args.episodes}), {len(agents)} model(s) on {args.backend}, {args.workers} {args.executor} worker(s); "
           f"load average before: {os.getloadavg()[0]:.1f}")
     options = parse_options(args.submitit_option)
-    backend = make_backend(args.executor, args.workers, args.out / "submitit", args.submitit_cluster, options,
+    executor = make_executor(args.executor, args.workers, args.out / "submitit", args.submitit_cluster, options,
                            args.ray_address)
     finished = False
     try:
         stats = evaluate(
-            agents, episodes, args.out, backend, args.max_episode_steps, args.episodes_per_job, video_cells,
-            env_backend=EnvBackend.from_args(args),
+            agents, episodes, args.out, executor, args.max_episode_steps, args.episodes_per_job, video_cells,
+            backend=EnvBackend.from_args(args),
         )
         finished = True
     except KeyboardInterrupt:
         raise SystemExit(f"interrupted: the finished episodes are in {args.out / RECORDS_FILE}; run again to resume")
     finally:
-        backend.close(cancel=not finished)
+        executor.close(cancel=not finished)
     for s in stats:
         line = f"{s.agent}: {s.episodes} episodes played ({s.skipped} already recorded)"
         if s.episodes:

@@ -26,9 +26,9 @@ from hvla.data import load_quantile_stats, open_training_dataset
 from hvla.data.collection import ensure_dataset, healthy_plan, with_execution_noise
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
 from hvla.evaluation import CheckpointAgent, Condition, evaluate_grid
-from hvla.expert import expert_version
-from hvla.rollouts import ExpertEpisodes
-from hvla.training import TrainConfig, train
+from hvla.agents.expert import expert_version
+from hvla.agents.episodes import ExpertEpisodes
+from hvla.trainers.bc import TrainConfig, train
 
 #: The CPU default: the compact backbone with 16 action queries (64 in the paper's model).
 CPU_BASE_CONFIG = HealthVLAConfig(use_health=False, backbone=CompactBackboneConfig(num_action_queries=16))

@@ -30,7 +30,7 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.keys import CHUNK_SIZE
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
-from hvla.objectives.rl import RefineConfig, refine
+from hvla.trainers.rl import RefineConfig, refine
 from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
 
 #: The final model of ``recipes/bc_finetune.py`` on its defaults (after its two DAgger rounds).

@@ -3,7 +3,7 @@
     python recipes/teleop.py --task 0 --joint 3 --weakness 0.5 --root data/teleop
     python recipes/teleop.py --task 2 --init-state 10 --health 1,0.7,1,1,1,1,1 --root data/teleop
 
-The key map is printed on start and shown in the window; ``hvla.teleop`` documents the mapping.
+The key map is printed on start and shown in the window; ``hvla.agents.teleop`` documents the mapping.
 Needs a display and the ``teleop`` extra (``pip install -e ".[teleop]"``).
 """
 
@@ -13,7 +13,7 @@ os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder logs errors only, so th
 
 import datasets
 
-from hvla.teleop import main
+from hvla.agents.teleop import main
 
 if __name__ == "__main__":
     datasets.disable_progress_bars()

@@ -24,9 +24,9 @@ from hvla.data.collection import (
     with_execution_noise,
 )
 from hvla.envs import DegradedArmEnv, ExecutionNoise
-from hvla.expert import ExpertPolicy
+from hvla.agents.expert import ExpertPolicy
 from hvla.health import health_from_weakness
-from hvla.rollouts import (
+from hvla.agents.episodes import (
     ExpertEpisodes,
     ExpertLabelledEpisodes,
     PolicyEpisodes,

@@ -1,4 +1,4 @@
-"""The evaluation protocol on a tiny grid: records, resume, determinism, tables, plots, videos, backends."""
+"""The evaluation protocol on a tiny grid: records, resume, determinism, tables, plots, videos, executors."""
 
 import importlib.util
 import shutil
@@ -23,7 +23,7 @@ from hvla.evaluation import (
     episode_seed,
     evaluate,
     grid_episodes,
-    make_backend,
+    make_executor,
     mcnemar_exact_p,
     onset_conditions,
     paired_differences,
@@ -56,13 +56,13 @@ def tiny_checkpoint(directory: Path) -> Path:
     return directory
 
 
-def run(out: Path, agents, backend: str = "inline", workers: int = 1, seed: int = 0, per_job: int = 4, **kwargs):
+def run(out: Path, agents, executor: str = "inline", workers: int = 1, seed: int = 0, per_job: int = 4, **kwargs):
     episodes = grid_episodes(CONDITIONS, TASKS, EPISODES, run_seed=seed)
-    backend = make_backend(backend, workers, out / "submitit", **kwargs)
+    pool = make_executor(executor, workers, out / "submitit", **kwargs)
     try:
-        return evaluate(agents, episodes, out, backend, MAX_STEPS, per_job, video_cells={(0, "healthy")}, progress=False)
+        return evaluate(agents, episodes, out, pool, MAX_STEPS, per_job, video_cells={(0, "healthy")}, progress=False)
     finally:
-        backend.close()
+        pool.close()
 
 
 def outcomes(out: Path) -> pd.DataFrame:
@@ -123,8 +123,8 @@ def test_conditions_are_named_and_validated():
 def test_bad_input_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="config.json"):
         CheckpointAgent(tmp_path)
-    with pytest.raises(ValueError, match="unknown backend"):
-        make_backend("threads", 2, tmp_path)
+    with pytest.raises(ValueError, match="unknown executor"):
+        make_executor("threads", 2, tmp_path)
     with pytest.raises(ValueError, match="tasks"):
         grid_episodes(CONDITIONS, tasks=[10])
 
@@ -271,11 +271,11 @@ def test_rerun_skips_recorded_episodes_and_repairs_a_torn_row(tiny_run, tmp_path
 EXPERT_RUN = f"""
 import sys
 from pathlib import Path
-from hvla.evaluation import Condition, ExpertAgent, evaluate, grid_episodes, make_backend
+from hvla.evaluation import Condition, ExpertAgent, evaluate, grid_episodes, make_executor
 out = Path(sys.argv[1])
 episodes = grid_episodes({list(CONDITIONS)!r}, {TASKS}, {EPISODES})
-backend = make_backend("inline", 1, out / "submitit")
-stats = evaluate([ExpertAgent(health_aware=True)], episodes, out, backend, {MAX_STEPS}, progress=False)
+executor = make_executor("inline", 1, out / "submitit")
+stats = evaluate([ExpertAgent(health_aware=True)], episodes, out, executor, {MAX_STEPS}, progress=False)
 print("played", stats[0].episodes)
 """
 
@@ -301,32 +301,32 @@ def test_a_run_refuses_records_of_another_run(tiny_run, tmp_path):
         run(out, tiny_run[1], seed=1)
     held_out = grid_episodes(CONDITIONS, TASKS, EPISODES, first_init_state=40)
     with pytest.raises(ValueError, match="first init state"):
-        evaluate(tiny_run[1], held_out, out, make_backend("inline", 1, out), MAX_STEPS, progress=False)
+        evaluate(tiny_run[1], held_out, out, make_executor("inline", 1, out), MAX_STEPS, progress=False)
     episodes = grid_episodes(CONDITIONS, TASKS, EPISODES)
     with pytest.raises(ValueError, match="max_episode_steps"):
-        evaluate(tiny_run[1], episodes, out, make_backend("inline", 1, out), MAX_STEPS + 1, progress=False)
+        evaluate(tiny_run[1], episodes, out, make_executor("inline", 1, out), MAX_STEPS + 1, progress=False)
 
 
 def test_same_seed_same_outcomes_on_worker_processes(tiny_run, tmp_path):
     out = tmp_path / "run"
-    run(out, [tiny_run[1][0]], backend="process", workers=2, per_job=1)  # other order, other processes
+    run(out, [tiny_run[1][0]], executor="process", workers=2, per_job=1)  # other order, other processes
     expected = outcomes(tiny_run[0])
     pd.testing.assert_frame_equal(outcomes(out), expected[expected["model"] == "expert-aware"].reset_index(drop=True))
 
 
-def test_submitit_local_backend_gives_the_same_records(tiny_run, tmp_path):
+def test_submitit_local_executor_gives_the_same_records(tiny_run, tmp_path):
     pytest.importorskip("submitit")
     out = tmp_path / "run"
-    run(out, [tiny_run[1][0]], backend="submitit", workers=2, submitit_cluster="local")
+    run(out, [tiny_run[1][0]], executor="submitit", workers=2, submitit_cluster="local")
     expected = outcomes(tiny_run[0])
     pd.testing.assert_frame_equal(outcomes(out), expected[expected["model"] == "expert-aware"].reset_index(drop=True))
     assert list((out / "submitit").glob("*_log.out"))  # the jobs ran as submitit jobs
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (optional)")
-def test_ray_local_backend_gives_the_same_records(tiny_run, tmp_path):
+def test_ray_local_executor_gives_the_same_records(tiny_run, tmp_path):
     out = tmp_path / "run"
-    run(out, [tiny_run[1][0]], backend="ray", workers=2)
+    run(out, [tiny_run[1][0]], executor="ray", workers=2)
     expected = outcomes(tiny_run[0])
     pd.testing.assert_frame_equal(outcomes(out), expected[expected["model"] == "expert-aware"].reset_index(drop=True))
 

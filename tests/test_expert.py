@@ -5,7 +5,7 @@ import pytest
 
 from hvla.envs import DegradedArmEnv
 from hvla.envs.sim import ArmSim, SimConfig
-from hvla.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
+from hvla.agents.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
 from hvla.health import health_from_weakness
 
 

@@ -24,25 +24,17 @@ from hvla.modules import (
     HealthConditionedVLA,
     HealthVLAConfig,
 )
-from hvla.objectives.rl import (
-    GROUP_KEY,
-    HEADS_FILE,
-    PRIVILEGED_STATE_KEY,
+from hvla.envs.refine import PRIVILEGED_STATE_KEY, EpisodeStarts, RandomHealthSettings, RefineEnvFactory
+from hvla.modules.rl_heads import (
     SAMPLE_LOG_PROB_KEY,
     SAMPLED_CHUNK_KEY,
     ChunkGaussian,
-    EpisodeStarts,
-    RefineConfig,
-    RefineEnvFactory,
-    add_group_key,
-    add_potential_shaping,
-    group_advantage,
-    latest_checkpoint,
     make_chunk_actor,
     make_exploration_policy,
-    refine,
-    set_chunk_reward,
 )
+from hvla.objectives.ppo import GROUP_KEY, add_group_key, add_potential_shaping, group_advantage, set_chunk_reward
+from hvla.trainers.checkpointing import latest_checkpoint
+from hvla.trainers.rl import HEADS_FILE, RefineConfig, refine
 
 IMAGE = 32
 TINY = HealthVLAConfig(
@@ -163,8 +155,7 @@ def test_potential_shaping_rewards_bringing_the_bowl_to_the_plate():
 
 
 def test_a_chunk_whose_episode_succeeds_midway_is_rewarded_and_observed_at_its_end():
-    config = RefineConfig.tiny(advantage="gae", max_episode_steps=40)
-    env = RefineEnvFactory(config, IMAGE, (0,))()
+    env = RefineEnvFactory(RandomHealthSettings(), IMAGE, (0,), max_episode_steps=40)()
     observation = env.reset()
     sim = env.base_env.sim
     address, plate = sim.model.joint(TARGET_BOWL).qposadr[0], sim.data.body("plate").xpos
@@ -181,7 +172,7 @@ def test_a_chunk_whose_episode_succeeds_midway_is_rewarded_and_observed_at_its_e
 
 
 def test_the_policy_sees_a_fresh_render_after_each_chunk():
-    env = RefineEnvFactory(RefineConfig.tiny(advantage="gae", max_episode_steps=40), IMAGE, (0,), chunk_size=4)()
+    env = RefineEnvFactory(RandomHealthSettings(), IMAGE, (0,), max_episode_steps=40, chunk_size=4)()
     observation = env.reset()
     observation[ACTION_CHUNK_KEY] = torch.full((4, 7), 0.5)
     chunk = env.step(observation)

@@ -30,8 +30,8 @@ from hvla.modules import (
     HealthVLAConfig,
 )
 from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
-from hvla.rollouts import ExpertEpisodes
-from hvla.training import TRAINER_STATE, StepBatchSampler, TrainConfig, train
+from hvla.agents.episodes import ExpertEpisodes
+from hvla.trainers import TRAINER_STATE, StepBatchSampler, TrainConfig, train
 
 IMAGE = 32
 TINY = HealthVLAConfig(

@@ -24,7 +24,7 @@ from hvla.data.writer import EpisodeWriter
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS
 from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
-from hvla.rollouts import run_parallel
+from hvla.agents.episodes import run_parallel
 
 LOG_NAME = "collection_log.jsonl"
 
@@ -155,7 +155,7 @@ def collect(
     """Play and record every spec not yet in the log; returns counts of saved / discarded / skipped / successful.
 
     Episodes are recorded as ``source`` unless their rollout carries its own at ``SOURCE_KEY``
-    (``hvla.rollouts.PolicyFirstEpisodes`` mixes policy and expert episodes).
+    (``hvla.agents.episodes.PolicyFirstEpisodes`` mixes policy and expert episodes).
     """
     done = completed_specs(writer.config.root)
     todo = [spec for spec in specs if spec not in done]

@@ -8,6 +8,7 @@ perturbations of its layout, generated once by :func:`generate_init_states` and 
 the shipped file has not drifted.
 """
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -31,7 +32,27 @@ from hvla.envs.scene import (
 NUM_TASKS = 10
 INIT_STATES_PER_TASK = 50
 INIT_STATES_VERSION = 1
+#: The one split of every task's init states. Training data (demonstrations, DAgger rollouts, RL
+#: episodes) starts from ``TRAIN_INIT_STATES``, every evaluation from ``EVAL_INIT_STATES``, so no
+#: reported success is measured on a start that a policy was trained on.
+TRAIN_INIT_STATES = range(0, 30)
+EVAL_INIT_STATES = range(30, INIT_STATES_PER_TASK)
+INIT_STATE_SPLITS = {"train": TRAIN_INIT_STATES, "eval": EVAL_INIT_STATES}
 INIT_STATES_PATH = Path(__file__).parent / "assets" / f"init_states_v{INIT_STATES_VERSION}.npz"
+
+
+def check_init_states(init_states: Iterable[int], split: str, what: str) -> None:
+    """Raise ValueError naming ``what`` unless every init state lies in ``split`` (``"train"`` or ``"eval"``)."""
+    allowed = INIT_STATE_SPLITS[split]
+    outside = sorted({int(s) for s in init_states} - set(allowed))
+    if outside:
+        raise ValueError(
+            f"{what} uses init states {outside[:8]}{' ...' if len(outside) > 8 else ''} outside the {split} split "
+            f"{allowed.start}..{allowed.stop - 1} (hvla.envs.tasks.INIT_STATE_SPLITS): training and evaluation "
+            f"starts must not overlap"
+        )
+
+
 #: Uniform perturbation of every object's xy (m) and yaw (rad) across init states.
 POSITION_NOISE = 0.01
 YAW_NOISE = 0.1

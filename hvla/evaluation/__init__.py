@@ -6,15 +6,15 @@ Pieces, in the order a run uses them (``recipes/evaluate.py`` puts them together
   which step) and suites of them; :func:`grid_episodes` fixes every episode's init state and seed;
 - :mod:`~hvla.evaluation.agents`: what is evaluated (:class:`ExpertAgent`, :class:`CheckpointAgent`);
 - :mod:`~hvla.evaluation.runner`: the worker side (:func:`run_job`: envs and policy built in
-  the worker, episodes played with :func:`hvla.rollouts.play`, optional mp4s);
-- :mod:`~hvla.evaluation.backends`: where jobs run (``inline``, ``process``, ``submitit``, ``ray``);
+  the worker, episodes played with :func:`hvla.agents.episodes.play`, optional mp4s);
+- :mod:`~hvla.evaluation.executors`: where jobs run (``inline``, ``process``, ``submitit``, ``ray``);
 - :mod:`~hvla.evaluation.records`: the append-only ``episodes.csv`` and ``run.json`` (resume);
 - :mod:`~hvla.evaluation.protocol`: :func:`evaluate` (resumable run) and :func:`write_report`;
 - :mod:`~hvla.evaluation.stats`, :mod:`~hvla.evaluation.tables`, :mod:`~hvla.evaluation.plots`.
 """
 
 from hvla.evaluation.agents import Agent, CheckpointAgent, ExpertAgent, parse_checkpoint
-from hvla.evaluation.backends import BACKENDS, Backend, make_backend, run_jobs
+from hvla.evaluation.executors import EXECUTORS, Executor, make_executor, run_jobs
 from hvla.evaluation.grid import (
     BETWEEN_LEVELS,
     SUITES,
@@ -49,12 +49,12 @@ from hvla.evaluation.tables import (
 )
 
 __all__ = [
-    "BACKENDS",
+    "EXECUTORS",
     "BETWEEN_LEVELS",
     "RECORDS_FILE",
     "SUITES",
     "Agent",
-    "Backend",
+    "Executor",
     "Cell",
     "CheckpointAgent",
     "Condition",
@@ -77,7 +77,7 @@ __all__ = [
     "episode_seed",
     "evaluate",
     "grid_episodes",
-    "make_backend",
+    "make_executor",
     "multi_joint_conditions",
     "onset_conditions",
     "paper_conditions",

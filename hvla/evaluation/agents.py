@@ -17,7 +17,7 @@ from typing import Protocol
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
-from hvla.expert import ExpertConfig, ExpertPolicy
+from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig
 from hvla.modules.policy import CONFIG_FILE

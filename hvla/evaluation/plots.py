@@ -1,10 +1,11 @@
-"""Success-rate heatmaps (PNG): joint x weakness and task x condition per model, and differences.
+"""Plots (PNG): success-rate heatmaps per model and their differences, training loss and RL learning curves.
 
 Matrices come from the records (:func:`joint_weakness_matrix`, :func:`task_condition_matrix`,
 rates in [0, 1], NaN where nothing was run); :func:`plot_heatmap` draws one, annotated in
 percent. A difference map (model minus baseline) uses a diverging scale centred on 0.
 """
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -14,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+import torch  # noqa: E402
 
 from hvla.health import JOINT_NAMES  # noqa: E402
 
@@ -78,3 +80,47 @@ def plot_heatmap(matrix: pd.DataFrame, title: str, path: Path, difference: bool 
     figure.savefig(path, dpi=120)
     plt.close(figure)
     return path
+
+
+def plot_loss_curve(history: list[tuple[int, float]], path: Path) -> None:
+    """Training loss per optimiser step (and a moving average), as a PNG."""
+    if not history:
+        return
+    steps, losses = zip(*history, strict=True)
+    window = max(1, len(losses) // 50)
+    smooth = torch.tensor(losses).unfold(0, window, 1).mean(1).tolist() if len(losses) >= window else list(losses)
+    figure, axis = plt.subplots(figsize=(6, 3.5))
+    axis.plot(steps, losses, alpha=0.3, label="loss")
+    axis.plot(steps[window - 1 :], smooth, label=f"mean of {window}")
+    axis.set_xlabel("optimiser step")
+    axis.set_ylabel("L1 on normalised chunk")
+    axis.set_yscale("log")
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def plot_learning_curve(history: list[dict[str, float]], path: Path) -> None:
+    """Success rate of the exploring policy and the PPO loss, per iteration, as a PNG."""
+    if not history:
+        return
+    iterations = [record["iteration"] for record in history]
+    figure, (success, loss) = plt.subplots(1, 2, figsize=(10, 3.5))
+    success.plot(iterations, [100 * record["success_rate"] for record in history], marker=".")
+    success.set_xlabel("iteration")
+    success.set_ylabel("training success rate (%)")
+    success.set_ylim(-2, 102)
+    for name in ("loss", "loss_objective", "loss_critic"):
+        values = [record.get(name, math.nan) for record in history]
+        if not all(math.isnan(v) for v in values):
+            loss.plot(iterations, values, marker=".", label=name)
+    loss.set_xlabel("iteration")
+    loss.set_ylabel("PPO loss (mean over minibatches)")
+    if loss.lines:
+        loss.legend()
+    else:
+        loss.set_title("no update yet: every group was uniform", fontsize=9)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)

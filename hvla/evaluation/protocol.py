@@ -1,7 +1,7 @@
 """Run the grid for several agents (resumable) and write the report (tables, heatmaps).
 
 :func:`evaluate` plays every episode not yet in ``<out>/episodes.csv``, in jobs of a few
-episodes on a backend, and appends each job's records as it finishes; :func:`evaluate_grid` is
+episodes on an executor, and appends each job's records as it finishes; :func:`evaluate_grid` is
 the one call recipes use (a grid on local worker processes, returning the records). :func:`write_report`
 turns the records into the paper's tables (markdown and LaTeX), a per-cell summary with
 Wilson intervals and the heatmaps.
@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, EnvBackend
 from hvla.evaluation.agents import Agent
-from hvla.evaluation.backends import Backend, make_backend, run_jobs
+from hvla.evaluation.executors import Executor, make_executor, run_jobs
 from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
 from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
 from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest, exclusive_run, read_records
@@ -71,7 +71,7 @@ def make_jobs(
     max_episode_steps: int,
     episodes_per_job: int,
     video_cells: Collection[tuple[int, str]] = (),
-    env_backend: EnvBackend = EnvBackend(),
+    backend: EnvBackend = EnvBackend(),
 ) -> list[EvalJob]:
     """Jobs of ``episodes_per_job`` consecutive episodes; episode 0 of each ``video_cells`` (task, condition) is filmed."""
     if episodes_per_job < 1:
@@ -82,7 +82,7 @@ def make_jobs(
         return str(video_path(out, agent.name, episode)) if filmed else None
 
     return [
-        EvalJob(agent, tuple(part), tuple(video(e) for e in part), max_episode_steps, env_backend)
+        EvalJob(agent, tuple(part), tuple(video(e) for e in part), max_episode_steps, backend)
         for part in (episodes[i : i + episodes_per_job] for i in range(0, len(episodes), episodes_per_job))
     ]
 
@@ -111,17 +111,18 @@ def evaluate(
     agents: Sequence[Agent],
     episodes: Sequence[EvalEpisode],
     out: Path,
-    backend: Backend,
+    executor: Executor,
     max_episode_steps: int,
     episodes_per_job: int = 8,
     video_cells: Collection[tuple[int, str]] = (),
     progress: bool = True,
-    env_backend: EnvBackend = EnvBackend(),
+    backend: EnvBackend = EnvBackend(),
 ) -> list[RunStats]:
-    """Play every (agent, episode) not yet recorded under ``out`` on ``env_backend``; one :class:`RunStats` per agent.
+    """Play every (agent, episode) not yet recorded under ``out`` on ``executor``'s workers, in the simulator
+    ``backend``; one :class:`RunStats` per agent.
 
     Runs into the same ``out`` take turns (the second plays what the first left missing).
-    Raises ValueError if ``out`` holds records of another run (another episode limit or env backend,
+    Raises ValueError if ``out`` holds records of another run (another episode limit or simulator,
     an agent name that meant something else, or the same episode with another seed or init state).
     """
     names = [agent.name for agent in agents]
@@ -130,17 +131,17 @@ def evaluate(
     with exclusive_run(out):
         records = RecordsFile(out / RECORDS_FILE)
         missing = unrecorded_episodes(records, names, episodes)
-        settings = {"max_episode_steps": max_episode_steps, "env_backend": asdict(env_backend)}
+        settings = {"max_episode_steps": max_episode_steps, "backend": asdict(backend)}
         check_manifest(out, settings, {a.name: a.describe() for a in agents})
         stats = []
         for agent in agents:
             todo = missing[agent.name]
-            jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells, env_backend)
+            jobs = make_jobs(agent, todo, out, max_episode_steps, episodes_per_job, video_cells, backend)
             bar = tqdm(total=len(todo), desc=agent.name, unit="episode", disable=not progress or not todo)
             played = successes = steps = 0
             cpu = 0.0
             start = time.perf_counter()
-            for _, results in run_jobs(backend, run_job, jobs):
+            for _, results in run_jobs(executor, run_job, jobs):
                 records.append(results)
                 played += len(results)
                 successes += sum(r.success for r in results)
@@ -227,15 +228,15 @@ def evaluate_grid(
     first_init_state: int = 0,
     seed: int = 0,
     max_episode_steps: int = MAX_EPISODE_STEPS,
-    env_backend: EnvBackend = EnvBackend(),
+    backend: EnvBackend = EnvBackend(),
 ) -> pd.DataFrame:
     """Play (or resume) ``agents`` on ``conditions`` x ``tasks`` in worker processes; all records under ``out``."""
     episodes = grid_episodes(conditions, tasks, episodes_per_cell, seed, first_init_state)
-    backend = make_backend("process", workers, out / "submitit")
+    executor = make_executor("process", workers, out / "submitit")
     finished = False
     try:
-        evaluate(agents, episodes, Path(out), backend, max_episode_steps, env_backend=env_backend)
+        evaluate(agents, episodes, Path(out), executor, max_episode_steps, backend=backend)
         finished = True
     finally:
-        backend.close(cancel=not finished)
+        executor.close(cancel=not finished)
     return read_records(Path(out) / RECORDS_FILE)

@@ -1,6 +1,6 @@
 """The worker side: play a job's episodes with one agent and return their records.
 
-:func:`run_job` is what every backend ships to its workers (a module-level function of
+:func:`run_job` is what every executor ships to its workers (a module-level function of
 picklable arguments). A worker process keeps its :class:`EpisodeRunner` (envs, loaded policy)
 between jobs of the same agent, so a process pool or Ray worker builds them once.
 """
@@ -22,7 +22,7 @@ from hvla.evaluation.agents import Agent
 from hvla.evaluation.grid import EvalEpisode
 from hvla.evaluation.records import EpisodeRecord
 from hvla.keys import CAMERAS, image_key
-from hvla.rollouts import play
+from hvla.agents.episodes import play
 
 #: Control rate of the env (frames per second of the videos).
 CONTROL_HZ = 20
@@ -36,7 +36,7 @@ class EvalJob:
     episodes: tuple[EvalEpisode, ...]
     video_paths: tuple[str | None, ...]
     max_episode_steps: int
-    env_backend: EnvBackend = EnvBackend()
+    backend: EnvBackend = EnvBackend()
 
 
 class EpisodeRunner:
@@ -47,9 +47,9 @@ class EpisodeRunner:
     live as long as the runner (dropping a TorchRL wrapper closes the env it wraps).
     """
 
-    def __init__(self, agent: Agent, max_episode_steps: int, env_backend: EnvBackend = EnvBackend()) -> None:
+    def __init__(self, agent: Agent, max_episode_steps: int, backend: EnvBackend = EnvBackend()) -> None:
         torch.set_num_threads(1)  # one core per worker: parallelism comes from workers
-        self.agent, self.max_episode_steps, self.env_backend = agent, max_episode_steps, env_backend
+        self.agent, self.max_episode_steps, self.backend = agent, max_episode_steps, backend
         self._bases: dict[tuple, tuple[DegradedArmEnv, TensorDictModuleBase | None]] = {}
         self._views: dict[tuple, TransformedEnv] = {}
 
@@ -59,7 +59,7 @@ class EpisodeRunner:
         render_every = 1 if video else self.agent.render_every
         base_key = (cameras, render_every)
         if base_key not in self._bases:
-            base = self.env_backend.make_env(
+            base = self.backend.make_env(
                 cameras=cameras,
                 image_size=self.agent.image_size,
                 max_episode_steps=self.max_episode_steps,
@@ -131,8 +131,8 @@ _cached: EpisodeRunner | None = None
 def run_job(job: EvalJob) -> list[EpisodeRecord]:
     """Play ``job``'s episodes in this process, reusing its runner when the agent, limit and env are the same."""
     global _cached
-    key = (job.agent, job.max_episode_steps, job.env_backend)
-    if _cached is None or (_cached.agent, _cached.max_episode_steps, _cached.env_backend) != key:
+    key = (job.agent, job.max_episode_steps, job.backend)
+    if _cached is None or (_cached.agent, _cached.max_episode_steps, _cached.backend) != key:
         if _cached is not None:
             _cached.close()
         _cached = EpisodeRunner(*key)

@@ -1,4 +1,4 @@
-"""Training objectives: L1 chunk behaviour cloning."""
+"""Training objectives: L1 chunk behaviour cloning (:mod:`~hvla.objectives.bc`) and chunk-level PPO pieces (:mod:`~hvla.objectives.ppo`)."""
 
 from hvla.objectives.bc import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
 

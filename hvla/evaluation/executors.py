@@ -1,7 +1,7 @@
 """Where evaluation jobs run: in-process, a local process pool, submitit (Slurm or local) or Ray.
 
-Every backend turns ``submit(fn, job)`` into a ``concurrent.futures.Future``; :func:`run_jobs`
-keeps ``backend.slots`` jobs in flight and yields results as they finish, so the caller records
+Every executor turns ``submit(fn, job)`` into a ``concurrent.futures.Future``; :func:`run_jobs`
+keeps ``executor.slots`` jobs in flight and yields results as they finish, so the caller records
 each job as soon as it is done (and a re-run resumes from there). The function and its job are
 picklable (:func:`hvla.evaluation.runner.run_job`, an :class:`~hvla.evaluation.runner.EvalJob`),
 and each worker builds its own env and policy: the scripted expert reads its env's simulation,
@@ -34,10 +34,10 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-BACKENDS: tuple[str, ...] = ("inline", "process", "submitit", "ray")
+EXECUTORS: tuple[str, ...] = ("inline", "process", "submitit", "ray")
 
 
-class Backend:
+class Executor:
     """Runs ``fn(job)`` somewhere and returns a Future; ``slots`` jobs should be in flight at once."""
 
     slots: int = 1
@@ -49,7 +49,7 @@ class Backend:
         """Release the workers; ``cancel`` drops jobs not yet finished."""
 
 
-class InlineBackend(Backend):
+class InlineExecutor(Executor):
     """Runs each job in this process when it is submitted."""
 
     def submit(self, fn: Callable[[Any], Any], job: Any) -> concurrent.futures.Future:
@@ -61,7 +61,7 @@ class InlineBackend(Backend):
         return future
 
 
-class ProcessBackend(Backend):
+class ProcessExecutor(Executor):
     """A pool of ``workers`` spawned processes (spawn: no inherited MuJoCo or EGL state)."""
 
     def __init__(self, workers: int) -> None:
@@ -75,12 +75,12 @@ class ProcessBackend(Backend):
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
 
 
-class SubmititBackend(Backend):
+class SubmititExecutor(Executor):
     """submitit jobs (Slurm or local subprocesses), ``workers`` at a time; a thread waits on each."""
 
     def __init__(self, workers: int, folder: Path, cluster: str | None = None, parameters: dict | None = None) -> None:
         if importlib.util.find_spec("submitit") is None:
-            raise ModuleNotFoundError("the submitit backend needs submitit: pip install submitit")
+            raise ModuleNotFoundError("the submitit executor needs submitit: pip install submitit")
         if cluster == "debug":
             raise ValueError("submitit's debug executor runs jobs only when asked for results: use --executor inline")
         import submitit
@@ -105,12 +105,12 @@ class SubmititBackend(Backend):
         self.waiters.shutdown(wait=not cancel, cancel_futures=cancel)
 
 
-class RayBackend(Backend):
+class RayExecutor(Executor):
     """Ray tasks of one CPU each, ``workers`` at a time, on the cluster at ``address`` or a local Ray."""
 
     def __init__(self, workers: int, address: str | None = None) -> None:
         if importlib.util.find_spec("ray") is None:
-            raise ModuleNotFoundError("the ray backend needs Ray: pip install ray")
+            raise ModuleNotFoundError("the ray executor needs Ray: pip install ray")
         import ray
 
         self.ray = ray
@@ -136,39 +136,39 @@ class RayBackend(Backend):
             self.ray.shutdown()
 
 
-def make_backend(
+def make_executor(
     name: str,
     workers: int,
     folder: Path,
     submitit_cluster: str | None = None,
     submitit_parameters: dict | None = None,
     ray_address: str | None = None,
-) -> Backend:
-    """The backend called ``name`` (one of :data:`BACKENDS`) with ``workers`` workers."""
-    if name not in BACKENDS:
-        raise ValueError(f"unknown backend {name!r}; choose one of {list(BACKENDS)}")
+) -> Executor:
+    """The executor called ``name`` (one of :data:`EXECUTORS`) with ``workers`` workers."""
+    if name not in EXECUTORS:
+        raise ValueError(f"unknown executor {name!r}; choose one of {list(EXECUTORS)}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if name == "inline":
-        return InlineBackend()
+        return InlineExecutor()
     if name == "process":
-        return ProcessBackend(workers)
+        return ProcessExecutor(workers)
     if name == "submitit":
-        return SubmititBackend(workers, Path(folder), submitit_cluster, submitit_parameters)
-    return RayBackend(workers, ray_address)
+        return SubmititExecutor(workers, Path(folder), submitit_cluster, submitit_parameters)
+    return RayExecutor(workers, ray_address)
 
 
-def run_jobs(backend: Backend, fn: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[tuple[Any, Any]]:
-    """Yield ``(job, fn(job))`` as jobs finish, ``backend.slots`` in flight; a job's error is raised here."""
+def run_jobs(executor: Executor, fn: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[tuple[Any, Any]]:
+    """Yield ``(job, fn(job))`` as jobs finish, ``executor.slots`` in flight; a job's error is raised here."""
     pending = iter(jobs)
     in_flight: dict[concurrent.futures.Future, Any] = {}
 
     def refill() -> None:
-        while len(in_flight) < backend.slots:
+        while len(in_flight) < executor.slots:
             job = next(pending, None)
             if job is None:
                 return
-            in_flight[backend.submit(fn, job)] = job
+            in_flight[executor.submit(fn, job)] = job
 
     refill()
     while in_flight:

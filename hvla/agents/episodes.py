@@ -21,7 +21,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 
 from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise
-from hvla.expert import ExpertConfig, ExpertPolicy
+from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import ACTION_KEY, CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
 

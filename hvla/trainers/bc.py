@@ -1,10 +1,9 @@
-"""Behaviour-cloning training loop shared by ``recipes/pretrain.py`` and ``recipes/bc_finetune.py``.
+"""The behaviour-cloning trainer shared by ``recipes/pretrain.py`` and ``recipes/bc_finetune.py``.
 
 Deterministic and resumable: batch ``k`` is a pure function of (seed, k), and a checkpoint holds
 the weights, the optimiser and scheduler state, the RNG state and the loss history, so a killed
 run resumed from its last checkpoint ends where an uninterrupted one would. Checkpoints are
-written to a fresh directory, then published by atomically replacing ``latest``; an interrupted
-save never damages the previous one.
+published atomically by ``hvla.trainers.checkpointing``.
 
 Layout of ``output_dir``: ``checkpoints/step-XXXXXXX/`` (model + ``trainer_state.pt``),
 ``latest`` (name of the newest checkpoint), ``model/`` (the final model), ``logs/`` (TorchRL
@@ -12,29 +11,22 @@ logger, CSV by default), ``loss_curve.png``.
 """
 
 import dataclasses
-import json
 import math
 import os
-import shutil
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import torch
+from torch.utils.data import Sampler
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from safetensors.torch import load_file  # noqa: E402
-from torch.utils.data import Sampler  # noqa: E402
-from torchrl.record.loggers import get_logger  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from hvla.data import batch_to_tensordict, make_dataloader  # noqa: E402
-from hvla.modules import HealthConditionedVLA  # noqa: E402
-from hvla.objectives import add_bc_targets, chunk_bc_loss  # noqa: E402
-
-TRAINER_STATE = "trainer_state.pt"
+from hvla.data import batch_to_tensordict, make_dataloader
+from hvla.evaluation.plots import plot_loss_curve
+from hvla.modules import HealthConditionedVLA
+from hvla.objectives import add_bc_targets, chunk_bc_loss
+from hvla.trainers.checkpointing import check_same_settings, load_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -165,7 +157,15 @@ def train(
         progress.set_postfix(loss=f"{running:.4f}")
         running, micro_done = 0.0, 0
         if step % config.checkpoint_every == 0 or step == config.steps:
-            _save_checkpoint(output_dir, policy, optimizer, scheduler, config, step, history)
+            state = {
+                "step": step,
+                "config": dataclasses.asdict(config),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "rng": torch.get_rng_state(),
+                "history": history,
+            }
+            save_checkpoint(output_dir, f"step-{step:07d}", policy, state)
     progress.close()
     policy.eval()
     model_dir = output_dir / "model"
@@ -174,76 +174,21 @@ def train(
     return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
 
 
-def publish_checkpoint(output_dir: Path, name: str, write: Callable[[Path], None]) -> Path:
-    """Write a checkpoint with ``write(directory)`` into a staging directory, move it to
-    ``checkpoints/<name>``, then point ``latest`` at it by an atomic rename; older ones go."""
-    checkpoints = output_dir / "checkpoints"
-    staging = checkpoints / f".{name}.tmp"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    write(staging)
-    final = checkpoints / name
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(staging, final)
-    pointer = output_dir / ".latest.tmp"
-    pointer.write_text(name)
-    os.replace(pointer, output_dir / "latest")
-    for old in checkpoints.iterdir():
-        if old.name != name and not old.name.startswith("."):
-            shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def latest_checkpoint(output_dir: str | os.PathLike) -> Path | None:
-    """The checkpoint directory ``output_dir/latest`` names, or None before the first one."""
-    pointer = Path(output_dir) / "latest"
-    return Path(output_dir) / "checkpoints" / pointer.read_text().strip() if pointer.is_file() else None
-
-
-def check_same_settings(output_dir: Path, saved: dict, current: dict, free: Sequence[str]) -> None:
-    """Refuse to resume a run whose settings differ (except the ``free`` ones, e.g. its length)."""
-    differing = sorted(k for k in current if k not in free and saved.get(k) != current[k])
-    if differing:
-        changes = ", ".join(f"{k}: {saved.get(k)} vs {current[k]}" for k in differing)
-        raise ValueError(f"{output_dir} holds a run with other settings ({changes}); use another output directory or the same settings")
-
-
-def load_policy_weights(policy: HealthConditionedVLA, checkpoint: Path) -> None:
-    """Load a checkpoint directory's weights into ``policy`` (checked against its config)."""
-    manifest = json.loads((checkpoint / "config.json").read_text())
-    policy.load_checked_state_dict(load_file(checkpoint / manifest["weights_file"]), source=str(checkpoint))
-
-
-def _save_checkpoint(output_dir, policy, optimizer, scheduler, config, step, history) -> None:
-    def write(directory: Path) -> None:
-        policy.save_pretrained(directory)
-        state = {
-            "step": step,
-            "config": dataclasses.asdict(config),
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "rng": torch.get_rng_state(),
-            "history": history,
-        }
-        torch.save(state, directory / TRAINER_STATE)
-
-    publish_checkpoint(output_dir, f"step-{step:07d}", write)
-
-
-def _resume(output_dir, policy, optimizer, scheduler, config, history) -> tuple[int, torch.Tensor | None]:
+def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, history) -> tuple[int, torch.Tensor | None]:
     """Load the latest checkpoint into the given objects; returns its step and RNG state."""
-    checkpoint = latest_checkpoint(output_dir)
-    if checkpoint is None:
+
+    def check(state: dict) -> None:
+        free = ["steps", "num_workers"]
+        saved_config = TrainConfig(**state["config"])
+        if all(saved_config.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
+            # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.
+            free += ["warmup_steps", "decay_step", "decay_factor"]
+        saved = dataclasses.asdict(saved_config)  # settings added since the checkpoint take their defaults
+        check_same_settings(output_dir, saved, dataclasses.asdict(config), free=free)
+
+    state = load_checkpoint(output_dir, policy, check=check)
+    if state is None:
         return 0, None
-    state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
-    free = ["steps", "num_workers"]
-    saved_config = TrainConfig(**state["config"])
-    if all(saved_config.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
-        # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.
-        free += ["warmup_steps", "decay_step", "decay_factor"]
-    saved = dataclasses.asdict(saved_config)  # settings added since the checkpoint take their defaults
-    check_same_settings(output_dir, saved, dataclasses.asdict(config), free=free)
-    load_policy_weights(policy, checkpoint)
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
@@ -251,22 +196,3 @@ def _resume(output_dir, policy, optimizer, scheduler, config, history) -> tuple[
     history.extend(state["history"])
     print(f"resuming {output_dir} from step {state['step']}")
     return int(state["step"]), state["rng"]
-
-
-def plot_loss_curve(history: list[tuple[int, float]], path: Path) -> None:
-    """Training loss per optimiser step (and a moving average), as a PNG."""
-    if not history:
-        return
-    steps, losses = zip(*history, strict=True)
-    window = max(1, len(losses) // 50)
-    smooth = torch.tensor(losses).unfold(0, window, 1).mean(1).tolist() if len(losses) >= window else list(losses)
-    figure, axis = plt.subplots(figsize=(6, 3.5))
-    axis.plot(steps, losses, alpha=0.3, label="loss")
-    axis.plot(steps[window - 1 :], smooth, label=f"mean of {window}")
-    axis.set_xlabel("optimiser step")
-    axis.set_ylabel("L1 on normalised chunk")
-    axis.set_yscale("log")
-    axis.legend()
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)

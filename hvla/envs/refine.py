@@ -1,0 +1,146 @@
+"""Env pieces for on-policy refinement: random episode starts, privileged state, the chunk-level env.
+
+- :class:`EpisodeStarts`: random task, init state and health (a ``HealthSampler``) per episode,
+  each start repeated ``repeats`` times in a row (the rollouts of one GRPO group).
+- :class:`PrivilegedState`: the simulator's object positions and the episode progress at
+  ``PRIVILEGED_STATE_KEY`` (for an asymmetric critic and reward shaping; never for the policy).
+- :func:`make_refine_env`: one or several envs executing whole 8-step chunks with
+  ``MultiAction``, rendering only where the policy looks.
+"""
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, EnvBase, MultiAction, ParallelEnv, Transform, TransformedEnv
+
+from hvla.envs.arm_env import DegradedArmEnv
+from hvla.envs.health_transforms import HealthSampler, RandomHealth
+from hvla.envs.sim import TARGET_BOWL
+from hvla.envs.tasks import NUM_TASKS, TRAIN_INIT_STATES, check_init_states
+from hvla.keys import CHUNK_SIZE
+
+#: [.., 7]: target bowl xyz, plate xyz (world, metres), episode progress (elapsed / limit).
+PRIVILEGED_STATE_KEY = ("privileged", "state")
+PRIVILEGED_STATE_DIM = 7
+
+
+class EpisodeStarts(Transform):
+    """Picks each episode at reset: a random task and init state, health from ``health``.
+
+    Each start is used ``repeats`` times in a row (the rollouts of one GRPO group); it is written
+    as ``task_id``, ``init_state_id`` and ``health`` into the reset TensorDict. Init states must
+    come from the training split (``hvla.envs.tasks.TRAIN_INIT_STATES``).
+    """
+
+    def __init__(
+        self,
+        health: HealthSampler,
+        repeats: int = 1,
+        tasks: Sequence[int] = tuple(range(NUM_TASKS)),
+        init_states: Sequence[int] = tuple(TRAIN_INIT_STATES),
+        seed: int | Sequence[int] | None = None,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        if repeats < 1:
+            raise ValueError(f"repeats must be >= 1, got {repeats}")
+        if not tasks or not init_states:
+            raise ValueError("tasks and init states must be non-empty")
+        check_init_states(init_states, "train", "EpisodeStarts")
+        self.health, self.repeats = health, repeats
+        self.tasks, self.init_states = tuple(tasks), tuple(init_states)
+        self.rng = np.random.default_rng(seed)
+        self._start: TensorDict | None = None
+        self._uses_left = 0
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        if self._uses_left == 0:
+            self._start = TensorDict(
+                task_id=torch.tensor(int(self.rng.choice(self.tasks))),
+                init_state_id=torch.tensor(int(self.rng.choice(self.init_states))),
+                health=torch.as_tensor(self.health.sample(), dtype=torch.float32),
+            )
+            self._uses_left = self.repeats
+        self._uses_left -= 1
+        tensordict = TensorDict() if tensordict is None else tensordict
+        return tensordict.update(self._start.clone())
+
+
+class PrivilegedState(Transform):
+    """Writes ``PRIVILEGED_STATE_KEY`` from the base env's simulation (for the critic and the shaping)."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[], out_keys=[PRIVILEGED_STATE_KEY])
+
+    def _read(self) -> torch.Tensor:
+        env: DegradedArmEnv = self.parent.base_env
+        data = env.sim.data
+        progress = env.elapsed_steps / env.max_episode_steps
+        return torch.tensor([*data.body(TARGET_BOWL).xpos, *data.body("plate").xpos, progress], dtype=torch.float32)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset.set(PRIVILEGED_STATE_KEY, self._read())
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict.set(PRIVILEGED_STATE_KEY, self._read())
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[PRIVILEGED_STATE_KEY] = Unbounded((PRIVILEGED_STATE_DIM,), dtype=torch.float32)
+        return observation_spec
+
+
+@dataclass(frozen=True)
+class RandomHealthSettings:
+    """``RandomHealth(num_degraded, weakness, continuous=True, healthy_probability)`` as a picklable value."""
+
+    num_degraded: tuple[int, ...] = (1, 2)
+    weakness: tuple[float, float] = (0.2, 0.95)
+    healthy_probability: float = 0.1
+
+    def sampler(self, seed: Sequence[int]) -> RandomHealth:
+        return RandomHealth(
+            self.num_degraded, self.weakness, continuous=True, healthy_probability=self.healthy_probability, seed=list(seed)
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class RefineEnvFactory:
+    """Builds one chunk-level refinement env (picklable, for ``ParallelEnv`` workers)."""
+
+    health: RandomHealthSettings
+    image_size: int
+    seed: tuple[int, ...]
+    #: Episodes per start in a row (the GRPO group size; 1 for GAE).
+    repeats: int = 1
+    max_episode_steps: int = 220
+    #: The policy's chunk size: cameras render only at the steps where the policy looks.
+    chunk_size: int = CHUNK_SIZE
+
+    def __call__(self) -> TransformedEnv:
+        env = DegradedArmEnv(image_size=self.image_size, max_episode_steps=self.max_episode_steps, render_every=self.chunk_size)
+        starts = EpisodeStarts(self.health.sampler([*self.seed, 0]), self.repeats, seed=[*self.seed, 1])
+        # PrivilegedState goes before MultiAction: transforms after it skip the chunk an episode ends in.
+        return TransformedEnv(env, Compose(starts, PrivilegedState(), MultiAction.from_vla(stack_rewards=False)))
+
+
+def make_refine_env(
+    num_envs: int,
+    health: RandomHealthSettings,
+    image_size: int,
+    seed: Sequence[int],
+    repeats: int = 1,
+    max_episode_steps: int = 220,
+    chunk_size: int = CHUNK_SIZE,
+) -> EnvBase:
+    """``num_envs`` chunk-level envs (a ``ParallelEnv`` when more than one), each with its own starts.
+
+    The chunk is executed open-loop, so the policy only sees the frames after a chunk's last
+    step: the cameras render there (``render_every=chunk_size``) and nowhere else.
+    """
+    factories = [
+        RefineEnvFactory(health, image_size, (*seed, worker), repeats, max_episode_steps, chunk_size) for worker in range(num_envs)
+    ]
+    return factories[0]() if num_envs == 1 else ParallelEnv(num_envs, factories)
