@@ -2,8 +2,9 @@
 
 import os
 
-# Headless by default: MuJoCo picks its OpenGL backend when it is first imported.
-# Set MUJOCO_GL=glfw (or osmesa) before importing hvla to override.
+# Headless by default. Our renderer reads MUJOCO_GL when it makes its context (whatever imported
+# mujoco first); robosuite (LIBERO) reads it when it is imported. Set MUJOCO_GL=glfw (or osmesa)
+# before importing hvla to override.
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's software rasterizer (llvmpipe, what EGL gives without a GPU) draws our small frames
 # fastest in the calling thread: its worker threads cost more in hand-offs than they save and

@@ -1,5 +1,9 @@
 """The degraded arm: kinematics, health semantics, TorchRL interface, success predicate, bad input."""
 
+import os
+import subprocess
+import sys
+import types
 import warnings
 from functools import partial
 
@@ -24,7 +28,7 @@ from hvla.envs.scene import (
     PLATE_HEIGHT,
     ROBOT_BASE_HEIGHT,
 )
-from hvla.envs.sim import ArmSim, SimConfig
+from hvla.envs.sim import ArmSim, SimConfig, make_gl_context
 from hvla.envs.tasks import INIT_STATES_PATH, generate_init_states, load_init_states
 from hvla.health import health_from_weakness
 from hvla.keys import image_key
@@ -433,3 +437,32 @@ def test_one_pass_cameras_equal_mujoco_renderer_per_camera():
     finally:
         renderer.close()
         sim.close()
+
+
+def test_rendering_works_when_torchrl_imports_mujoco_first():
+    script = (
+        "from torchrl.envs import InitTracker\n"
+        "import hvla\n"
+        "from hvla.envs import DegradedArmEnv\n"
+        "env = DegradedArmEnv(image_size=32, cameras=('agentview',))\n"
+        "assert env.reset()['observation', 'image', 'agentview'].max() > 0\n"
+        "env.close()\n"
+    )
+    headless = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")}
+    result = subprocess.run([sys.executable, "-c", script], env=headless, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_gl_context_follows_an_explicit_mujoco_gl(monkeypatch):
+    made = []
+
+    class RecordingContext:
+        def __init__(self, width: int, height: int) -> None:
+            made.append((width, height))
+
+        def make_current(self) -> None:
+            pass
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setitem(sys.modules, "mujoco.osmesa", types.SimpleNamespace(GLContext=RecordingContext))
+    assert isinstance(make_gl_context(64, 32), RecordingContext) and made == [(64, 32)]

@@ -5,6 +5,8 @@ Plain numpy in, numpy out. One policy step (20 Hz) runs ``physics_steps_per_acti
 physics steps and holds them in between (zero-order hold).
 """
 
+import importlib
+import os
 import warnings
 from dataclasses import dataclass
 from typing import Protocol
@@ -134,6 +136,23 @@ class GraspGeometry:
         return cls(float(np.mean(bowl_high[:2] - bowl_low[:2]) / 2), float(bowl_high[2]), float(plate_high[2]))
 
 
+def make_gl_context(width: int, height: int) -> "mujoco.GLContext":
+    """An offscreen OpenGL context, made current: EGL unless ``MUJOCO_GL`` names another backend.
+
+    ``mujoco.GLContext`` is fixed when ``mujoco`` is first imported, so it ignores a ``MUJOCO_GL``
+    set afterwards (by ``import hvla`` after ``import torchrl.envs``, say) and falls back to GLFW,
+    which needs a display. Reading the variable here makes rendering independent of import order.
+    """
+    backend = os.environ.get("MUJOCO_GL", "egl").lower().strip()
+    if backend in ("egl", "osmesa"):
+        context_class = importlib.import_module(f"mujoco.{backend}").GLContext
+    else:  # a windowed backend the user asked for, as mujoco resolved it
+        context_class = mujoco.GLContext
+    context = context_class(width, height)
+    context.make_current()
+    return context
+
+
 class MultiCameraRenderer:
     """Renders several fixed cameras side by side in one offscreen pass with one read-back.
 
@@ -144,8 +163,7 @@ class MultiCameraRenderer:
 
     def __init__(self, model: mujoco.MjModel, size: int, cameras: tuple[str, ...]) -> None:
         self.size = size
-        self._gl_context = mujoco.GLContext(size * len(cameras), size)
-        self._gl_context.make_current()
+        self._gl_context = make_gl_context(size * len(cameras), size)
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._scene = mujoco.MjvScene(model, maxgeom=10_000)
