@@ -243,18 +243,41 @@ def test_batched_envs(batched):
         env.close()
 
 
-def test_random_health_sampler_distribution():
-    sampler = RandomHealth(num_degraded=(1, 2), weakness=(0.3, 0.9), seed=0)
-    samples = np.array([sampler.sample() for _ in range(400)])
-    degraded = (samples < 1).sum(1)
-    assert set(degraded) == {1, 2}
-    assert set(np.round(1 - samples[samples < 1], 6)) == {0.3, 0.9}
-    continuous = RandomHealth(weakness=(0.2, 0.4), continuous=True, healthy_probability=0.5, seed=0)
-    samples = np.array([continuous.sample() for _ in range(400)])
-    healthy = (samples == 1).all(1)
-    assert 0.4 < healthy.mean() < 0.6
-    levels = 1 - samples[~healthy].min(1)
-    assert levels.min() >= 0.2 and levels.max() <= 0.4
+@pytest.mark.parametrize(
+    "sampler",
+    [
+        lambda: RandomHealth(num_degraded=(1, 2), weakness=(0.2, 0.9), continuous=True, seed=0),
+        lambda: FixedHealth.single_joint(3, 0.5),
+        lambda: FailureOnset(RandomHealth(num_degraded=1, seed=0), onset_step=1),
+    ],
+    ids=["random", "fixed", "onset"],
+)
+def test_health_samplers_fill_every_row_of_a_batched_env(sampler):
+    env = TransformedEnv(DegradedArmEnv(num_envs=2, cameras=(), max_episode_steps=3), sampler())
+    rollout = env.rollout(3, break_when_any_done=False)
+    env.close()
+    health = rollout["next", "observation", "health"]
+    assert health.shape == (2, 3, 7)
+    assert (health[:, -1] < 1).any(-1).all()  # every row degraded by its last step
+
+
+def test_random_health_draws_per_row_and_only_for_rows_being_reset():
+    env = TransformedEnv(DegradedArmEnv(num_envs=3, cameras=()), RandomHealth(weakness=(0.2, 0.9), continuous=True, seed=0))
+    env.reset()
+    first = [sim.health.copy() for sim in env.base_env.sims]
+    env.reset(TensorDict(_reset=torch.tensor([[False], [True], [False]]), batch_size=[3]))
+    again = [sim.health.copy() for sim in env.base_env.sims]
+    env.close()
+    assert len({tuple(health) for health in first}) == 3
+    assert np.array_equal(again[0], first[0]) and np.array_equal(again[2], first[2])
+    assert not np.array_equal(again[1], first[1])
+
+
+def test_random_health_takes_an_int_number_of_degraded_joints():
+    env = TransformedEnv(DegradedArmEnv(cameras=()), RandomHealth(num_degraded=1, seed=0))
+    health = env.reset()["health"]
+    env.close()
+    assert int((health < 1).sum()) == 1
 
 
 def _episode_reset(task_ids, init_state_ids, healths, batch_size=()) -> TensorDict:

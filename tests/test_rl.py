@@ -24,7 +24,7 @@ from hvla.modules import (
     HealthConditionedVLA,
     HealthVLAConfig,
 )
-from hvla.envs.refine import PRIVILEGED_STATE_KEY, EpisodeStarts, RandomHealthSettings, RefineEnvFactory
+from hvla.envs.refine import PRIVILEGED_STATE_KEY, EpisodeStarts, RefineEnvFactory
 from hvla.modules.rl_heads import (
     SAMPLE_LOG_PROB_KEY,
     SAMPLED_CHUNK_KEY,
@@ -155,7 +155,7 @@ def test_potential_shaping_rewards_bringing_the_bowl_to_the_plate():
 
 
 def test_a_chunk_whose_episode_succeeds_midway_is_rewarded_and_observed_at_its_end():
-    env = RefineEnvFactory(RandomHealthSettings(), IMAGE, (0,), max_episode_steps=40)()
+    env = RefineEnvFactory(RefineConfig().health, IMAGE, (0,), max_episode_steps=40)()
     observation = env.reset()
     sim = env.base_env.sim
     address, plate = sim.model.joint(TARGET_BOWL).qposadr[0], sim.data.body("plate").xpos
@@ -172,7 +172,7 @@ def test_a_chunk_whose_episode_succeeds_midway_is_rewarded_and_observed_at_its_e
 
 
 def test_the_policy_sees_a_fresh_render_after_each_chunk():
-    env = RefineEnvFactory(RandomHealthSettings(), IMAGE, (0,), max_episode_steps=40, chunk_size=4)()
+    env = RefineEnvFactory(RefineConfig().health, IMAGE, (0,), max_episode_steps=40, chunk_size=4)()
     observation = env.reset()
     observation[ACTION_CHUNK_KEY] = torch.full((4, 7), 0.5)
     chunk = env.step(observation)
@@ -186,7 +186,7 @@ def test_the_policy_sees_a_fresh_render_after_each_chunk():
 
 def test_episode_starts_repeat_each_start_for_a_group():
     env = TransformedEnv(
-        DegradedArmEnv(cameras=(), max_episode_steps=16), EpisodeStarts(RandomHealth((1, 2), seed=0), repeats=2, seed=0)
+        DegradedArmEnv(cameras=(), max_episode_steps=16), EpisodeStarts(RandomHealth(num_degraded=(1, 2), seed=0), repeats=2, seed=0)
     )
     starts = []
     for _ in range(6):

@@ -15,6 +15,7 @@ from hvla.envs.health_transforms import (
     PAPER_WEAKNESS_LEVELS,
     FailureOnset,
     FixedHealth,
+    HealthDistribution,
     HealthSampler,
     RandomHealth,
 )
@@ -40,6 +41,7 @@ __all__ = [
     "ExecutionNoise",
     "FailureOnset",
     "FixedHealth",
+    "HealthDistribution",
     "HealthSampler",
     "RandomHealth",
     "SimConfig",

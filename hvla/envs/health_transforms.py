@@ -1,12 +1,15 @@
-"""Health samplers as TorchRL transforms: they write the env's ``"health"`` command.
+"""Random health as one configuration, and health samplers as TorchRL transforms that write the env's ``"health"``.
 
-Each sampler draws a health vector at every reset (fixed, one joint at a weakness level, random
-single- or multi-joint). :class:`FailureOnset` changes health mid-episode. Put them inside each
+:class:`HealthDistribution` describes random per-episode health (healthy share, number of
+degraded joints, weakness, joints, mid-episode onsets); collection plans, DAgger and RL draw
+from it, and :class:`RandomHealth` puts it in an env. Every sampler draws once per episode and
+per row of a batched env (only the rows being reset, see ``"_reset"``). Put samplers inside each
 worker's env (``ParallelEnv(n, lambda: TransformedEnv(DegradedArmEnv(), RandomHealth(seed=i)))``)
 so that every worker draws its own.
 """
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -18,22 +21,130 @@ from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
 
 #: The paper's weakness levels w (health h = 1 - w).
 PAPER_WEAKNESS_LEVELS: tuple[float, ...] = (0.3, 0.5, 0.7, 0.9)
+#: A health draw: the episode's health vector and the step its failure strikes (None: from the reset on).
+HealthDraw = tuple[np.ndarray, int | None]
+
+
+@dataclass(frozen=True)
+class HealthDistribution:
+    """Random per-episode health, drawn with :meth:`sample`.
+
+    Args:
+        healthy_probability: share of fully healthy episodes.
+        num_degraded: the possible numbers of degraded joints (an int for one).
+        num_degraded_probabilities: the probability of each entry of ``num_degraded`` (None: uniform).
+        weakness: the weakness levels w (h = 1 - w) drawn uniformly, or ``(low, high)`` with ``continuous``.
+        continuous: draw each joint's w uniformly in ``[weakness[0], weakness[1]]``.
+        joints: the joints that may degrade (ids 0..6).
+        onset_probability: share of degraded episodes whose failure strikes mid-episode: healthy
+            for the first ``onset_step`` steps, then the drawn health (observed as such) from that step on.
+        onset_steps: ``(low, high)``, the range the onset step is drawn from uniformly (inclusive).
+    """
+
+    healthy_probability: float = 0.0
+    num_degraded: int | tuple[int, ...] = (1,)
+    num_degraded_probabilities: tuple[float, ...] | None = None
+    weakness: tuple[float, ...] = PAPER_WEAKNESS_LEVELS
+    continuous: bool = False
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS))
+    onset_probability: float = 0.0
+    onset_steps: tuple[int, int] = (40, 80)
+
+    def __post_init__(self) -> None:
+        counts = (self.num_degraded,) if isinstance(self.num_degraded, int) else self.num_degraded
+        object.__setattr__(self, "num_degraded", tuple(int(k) for k in counts))
+        for name in ("weakness", "joints", "onset_steps"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        if self.num_degraded_probabilities is not None:
+            object.__setattr__(self, "num_degraded_probabilities", tuple(float(p) for p in self.num_degraded_probabilities))
+        self._validate()
+
+    def _validate(self) -> None:
+        for name in ("healthy_probability", "onset_probability"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        if not self.joints or len(set(self.joints)) != len(self.joints) or not all(0 <= j < NUM_JOINTS for j in self.joints):
+            raise ValueError(f"joints must be distinct joint ids in 0..{NUM_JOINTS - 1}, got {self.joints}")
+        if not self.num_degraded or not all(1 <= k <= len(self.joints) for k in self.num_degraded):
+            raise ValueError(f"num_degraded must lie in 1..{len(self.joints)} (the number of joints), got {self.num_degraded}")
+        probabilities = self.num_degraded_probabilities
+        if probabilities is not None:
+            if len(probabilities) != len(self.num_degraded) or not all(0.0 <= p <= 1.0 for p in probabilities):
+                raise ValueError(
+                    f"num_degraded_probabilities must give one probability in [0, 1] per entry of num_degraded "
+                    f"{self.num_degraded}, got {probabilities}"
+                )
+            if not np.isclose(sum(probabilities), 1.0):
+                raise ValueError(f"num_degraded_probabilities must sum to 1, got {probabilities} (sum {sum(probabilities)})")
+        if not self.weakness or not all(0.0 <= w <= 1.0 for w in self.weakness):
+            raise ValueError(f"weakness levels must lie in [0, 1], got {self.weakness}")
+        if self.continuous and (len(self.weakness) != 2 or self.weakness[0] > self.weakness[1]):
+            raise ValueError(f"continuous weakness takes (low, high) with low <= high, got {self.weakness}")
+        if len(self.onset_steps) != 2 or not 1 <= self.onset_steps[0] <= self.onset_steps[1]:
+            raise ValueError(f"onset_steps must be (low, high) with 1 <= low <= high, got {self.onset_steps}")
+
+    def sample(self, rng: np.random.Generator) -> HealthDraw:
+        """One episode's health and onset step (None: the health holds from the reset on)."""
+        health = np.ones(NUM_JOINTS)
+        if rng.random() < self.healthy_probability:
+            return health, None
+        count = rng.choice(self.num_degraded, p=self.num_degraded_probabilities)
+        chosen = rng.choice(self.joints, size=count, replace=False)
+        if self.continuous:
+            levels = rng.uniform(*self.weakness, size=count)
+        else:
+            levels = rng.choice(self.weakness, size=count)
+        health[chosen] = 1.0 - levels
+        if self.onset_probability and rng.random() < self.onset_probability:
+            return health, int(rng.integers(self.onset_steps[0], self.onset_steps[1] + 1))
+        return health, None
 
 
 class HealthSampler(Transform):
-    """Base class: sets ``"health"`` in the reset TensorDict from :meth:`sample`."""
+    """Base class: writes ``"health"`` from :meth:`draw`, one draw per episode and per row of a batched env.
+
+    At reset, each row being reset (every row, or those ``"_reset"`` flags) gets a draw. A draw
+    with onset step k runs its row's steps 0..k-1 healthy and step k on under the drawn health
+    (the failure strikes while step k's action executes): the observed ``("observation",
+    "health")`` is ones up to the frame step k acts from and the new health from its result on.
+    """
 
     def __init__(self) -> None:
         super().__init__(in_keys=[], out_keys=[])
+        self._health = np.ones((0, NUM_JOINTS))
+        self._onset = np.zeros(0, dtype=np.int64)
+        self._steps = np.zeros(0, dtype=np.int64)
 
-    def sample(self) -> np.ndarray:
-        """The health vector of the next episode."""
+    def draw(self) -> HealthDraw:
+        """The health vector of the next episode and its onset step (None: from the reset on)."""
         raise NotImplementedError
 
+    def _command(self) -> torch.Tensor:
+        health = np.where((self._steps >= self._onset)[:, None], self._health, 1.0)
+        return torch.as_tensor(health, dtype=torch.float32).reshape(*self.parent.batch_size, NUM_JOINTS)
+
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        batch = self.parent.batch_size
+        rows = batch.numel()
         if tensordict is None:
-            tensordict = TensorDict()
-        tensordict.set(HEALTH_COMMAND_KEY, torch.as_tensor(self.sample(), dtype=torch.float32))
+            tensordict = TensorDict(batch_size=batch)
+        reset = tensordict.get("_reset", None)
+        if reset is None or len(self._steps) != rows:
+            resetting = np.ones(rows, dtype=bool)
+            self._health, self._onset = np.ones((rows, NUM_JOINTS)), np.zeros(rows, dtype=np.int64)
+            self._steps = np.zeros(rows, dtype=np.int64)
+        else:
+            resetting = reset.reshape(rows).cpu().numpy()
+        for row in np.flatnonzero(resetting):
+            health, onset = self.draw()
+            self._health[row], self._onset[row], self._steps[row] = health, onset or 0, 0
+        return tensordict.set(HEALTH_COMMAND_KEY, self._command())
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # The env reads the command at every step from a copy of the input: write it every step.
+        if len(self._steps):
+            tensordict.set(HEALTH_COMMAND_KEY, self._command())
+            self._steps += 1
         return tensordict
 
 
@@ -49,104 +160,46 @@ class FixedHealth(HealthSampler):
         """One joint at the paper's weakness level w (h = 1 - w), the others healthy."""
         return cls(health_from_weakness(joint, weakness))
 
-    def sample(self) -> np.ndarray:
-        return self.health
+    def draw(self) -> HealthDraw:
+        return self.health, None
 
 
 class RandomHealth(HealthSampler):
-    """Random degradations: ``k`` distinct joints (k drawn from ``num_degraded``), each with a weakness level.
+    """Health drawn from a :class:`HealthDistribution` (onsets included) every episode.
 
-    Args:
-        num_degraded: the possible numbers of degraded joints, drawn uniformly (``(1,)`` for the
-            paper's single-joint setting, ``(1, 2, 3)`` for multi-joint).
-        weakness: the levels w drawn uniformly, or ``(low, high)`` with ``continuous=True``.
-        continuous: draw w uniformly in ``[weakness[0], weakness[1]]`` instead of from the list.
-        healthy_probability: chance of a fully healthy episode.
-        joints: the joints that may degrade (default: all seven).
-        seed: seed of this sampler's generator.
+    ``RandomHealth(num_degraded=(1, 2))`` is shorthand for ``RandomHealth(HealthDistribution(num_degraded=(1, 2)))``:
+    keyword arguments other than ``seed`` are the distribution's fields.
     """
 
-    def __init__(
-        self,
-        num_degraded: Sequence[int] = (1,),
-        weakness: Sequence[float] = PAPER_WEAKNESS_LEVELS,
-        *,
-        continuous: bool = False,
-        healthy_probability: float = 0.0,
-        joints: Sequence[int] = tuple(range(NUM_JOINTS)),
-        seed: int | None = None,
-    ) -> None:
+    def __init__(self, distribution: HealthDistribution | None = None, *, seed: int | Sequence[int] | None = None, **fields) -> None:
         super().__init__()
-        if not num_degraded or min(num_degraded) < 1 or max(num_degraded) > len(joints):
-            raise ValueError(f"num_degraded must lie in 1..{len(joints)}, got {tuple(num_degraded)}")
-        if continuous and len(weakness) != 2:
-            raise ValueError(f"continuous weakness takes (low, high), got {tuple(weakness)}")
-        if not all(0.0 <= w <= 1.0 for w in weakness):
-            raise ValueError(f"weakness levels must lie in [0, 1], got {tuple(weakness)}")
-        if not 0.0 <= healthy_probability <= 1.0:
-            raise ValueError(f"healthy_probability must lie in [0, 1], got {healthy_probability}")
-        self.num_degraded = tuple(num_degraded)
-        self.weakness = tuple(weakness)
-        self.continuous = continuous
-        self.healthy_probability = healthy_probability
-        self.joints = np.asarray(joints)
+        if distribution is not None and fields:
+            raise TypeError(f"give RandomHealth a HealthDistribution or its fields, not both (got {sorted(fields)})")
+        self.distribution = distribution if distribution is not None else HealthDistribution(**fields)
         self.rng = np.random.default_rng(seed)
 
-    def sample(self) -> np.ndarray:
-        health = np.ones(NUM_JOINTS)
-        if self.rng.random() < self.healthy_probability:
-            return health
-        count = self.rng.choice(self.num_degraded)
-        chosen = self.rng.choice(self.joints, size=count, replace=False)
-        if self.continuous:
-            levels = self.rng.uniform(*self.weakness, size=count)
-        else:
-            levels = self.rng.choice(self.weakness, size=count)
-        health[chosen] = 1.0 - levels
-        return health
+    def draw(self) -> HealthDraw:
+        return self.distribution.sample(self.rng)
 
 
 class FailureOnset(HealthSampler):
-    """Start each episode with ``before`` and switch to ``after`` at step ``onset_step`` (a failure mid-task).
+    """Healthy at first, ``after`` from step ``onset_step`` on (a failure mid-task).
 
     ``onset_step`` is an int, or ``(low, high)`` to draw it uniformly per episode (inclusive).
-    ``after`` is a health vector or another :class:`HealthSampler` drawn at each onset.
+    ``after`` is a health vector or another :class:`HealthSampler`, drawn at each reset.
     """
 
     def __init__(
-        self,
-        after: Sequence[float] | np.ndarray | HealthSampler,
-        onset_step: int | tuple[int, int],
-        before: Sequence[float] | np.ndarray | None = None,
-        seed: int | None = None,
+        self, after: Sequence[float] | np.ndarray | HealthSampler, onset_step: int | tuple[int, int], seed: int | None = None
     ) -> None:
         super().__init__()
         self.after = after if isinstance(after, HealthSampler) else FixedHealth(after)
-        self.before = validate_health(np.ones(NUM_JOINTS) if before is None else before, "before")
         low, high = (onset_step, onset_step) if isinstance(onset_step, int) else onset_step
         if not 0 <= low <= high:
             raise ValueError(f"onset_step must be >= 0 (or a range low <= high), got {onset_step}")
         self.onset_range = (low, high)
         self.rng = np.random.default_rng(seed)
-        self._steps = 0
-        self._onset = low
-        self._after_health: np.ndarray | None = None
 
-    def sample(self) -> np.ndarray:
-        return self.before
-
-    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
-        self._steps = 0
-        self._onset = int(self.rng.integers(self.onset_range[0], self.onset_range[1] + 1))
-        self._after_health = None
-        return super()._reset_env_preprocess(tensordict)
-
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # The env reads the command at every step from a copy of the input, so it is written
-        # at every step from the onset on.
-        if self._steps >= self._onset:
-            if self._after_health is None:
-                self._after_health = self.after.sample()
-            tensordict.set(HEALTH_COMMAND_KEY, torch.as_tensor(self._after_health, dtype=torch.float32))
-        self._steps += 1
-        return tensordict
+    def draw(self) -> HealthDraw:
+        health, _ = self.after.draw()
+        return health, int(self.rng.integers(self.onset_range[0], self.onset_range[1] + 1))

@@ -1,6 +1,6 @@
 """Env pieces for on-policy refinement: random episode starts, privileged state, the chunk-level env.
 
-- :class:`EpisodeStarts`: random task, init state and health (a ``HealthSampler``) per episode,
+- :class:`EpisodeStarts`: random task, init state and health (from a ``HealthSampler``) per episode,
   each start repeated ``repeats`` times in a row (the rollouts of one GRPO group).
 - :class:`PrivilegedState`: the simulator's object positions and the episode progress at
   ``PRIVILEGED_STATE_KEY`` (for an asymmetric critic and reward shaping; never for the policy).
@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, EnvBase, MultiAction, ParallelEnv, Transform, TransformedEnv
 
 from hvla.envs.arm_env import DegradedArmEnv
-from hvla.envs.health_transforms import HealthSampler, RandomHealth
+from hvla.envs.health_transforms import HealthDistribution, HealthDraw, HealthSampler, RandomHealth
 from hvla.envs.sim import TARGET_BOWL
 from hvla.envs.tasks import NUM_TASKS, TRAIN_INIT_STATES, check_init_states
 from hvla.keys import CHUNK_SIZE
@@ -28,12 +28,13 @@ PRIVILEGED_STATE_KEY = ("privileged", "state")
 PRIVILEGED_STATE_DIM = 7
 
 
-class EpisodeStarts(Transform):
-    """Picks each episode at reset: a random task and init state, health from ``health``.
+class EpisodeStarts(HealthSampler):
+    """Picks each episode at reset: a random task and init state, health (and its onset) drawn from ``health``.
 
     Each start is used ``repeats`` times in a row (the rollouts of one GRPO group); it is written
-    as ``task_id``, ``init_state_id`` and ``health`` into the reset TensorDict. Init states must
-    come from the training split (``hvla.envs.tasks.TRAIN_INIT_STATES``).
+    as ``task_id``, ``init_state_id`` and ``health`` into the reset TensorDict, and a drawn onset
+    applies as in any :class:`~hvla.envs.HealthSampler`. Init states must come from the training
+    split (``hvla.envs.tasks.TRAIN_INIT_STATES``). One per unbatched env (``ParallelEnv`` workers).
     """
 
     def __init__(
@@ -44,7 +45,7 @@ class EpisodeStarts(Transform):
         init_states: Sequence[int] = tuple(TRAIN_INIT_STATES),
         seed: int | Sequence[int] | None = None,
     ) -> None:
-        super().__init__(in_keys=[], out_keys=[])
+        super().__init__()
         if repeats < 1:
             raise ValueError(f"repeats must be >= 1, got {repeats}")
         if not tasks or not init_states:
@@ -53,20 +54,22 @@ class EpisodeStarts(Transform):
         self.health, self.repeats = health, repeats
         self.tasks, self.init_states = tuple(tasks), tuple(init_states)
         self.rng = np.random.default_rng(seed)
-        self._start: TensorDict | None = None
+        self._start: tuple[int, int, HealthDraw] | None = None
         self._uses_left = 0
 
-    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+    def draw(self) -> HealthDraw:
         if self._uses_left == 0:
-            self._start = TensorDict(
-                task_id=torch.tensor(int(self.rng.choice(self.tasks))),
-                init_state_id=torch.tensor(int(self.rng.choice(self.init_states))),
-                health=torch.as_tensor(self.health.sample(), dtype=torch.float32),
-            )
+            self._start = (int(self.rng.choice(self.tasks)), int(self.rng.choice(self.init_states)), self.health.draw())
             self._uses_left = self.repeats
         self._uses_left -= 1
-        tensordict = TensorDict() if tensordict is None else tensordict
-        return tensordict.update(self._start.clone())
+        return self._start[2]
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        if self.parent.batch_size:
+            raise ValueError("EpisodeStarts needs an unbatched env (batch_size []): give each ParallelEnv worker its own")
+        tensordict = super()._reset_env_preprocess(tensordict)
+        task_id, init_state_id, _ = self._start
+        return tensordict.update({"task_id": torch.tensor(task_id), "init_state_id": torch.tensor(init_state_id)})
 
 
 class PrivilegedState(Transform):
@@ -92,25 +95,11 @@ class PrivilegedState(Transform):
         return observation_spec
 
 
-@dataclass(frozen=True)
-class RandomHealthSettings:
-    """``RandomHealth(num_degraded, weakness, continuous=True, healthy_probability)`` as a picklable value."""
-
-    num_degraded: tuple[int, ...] = (1, 2)
-    weakness: tuple[float, float] = (0.2, 0.95)
-    healthy_probability: float = 0.1
-
-    def sampler(self, seed: Sequence[int]) -> RandomHealth:
-        return RandomHealth(
-            self.num_degraded, self.weakness, continuous=True, healthy_probability=self.healthy_probability, seed=list(seed)
-        )
-
-
 @dataclass(frozen=True, eq=False)
 class RefineEnvFactory:
     """Builds one chunk-level refinement env (picklable, for ``ParallelEnv`` workers)."""
 
-    health: RandomHealthSettings
+    health: HealthDistribution
     image_size: int
     seed: tuple[int, ...]
     #: Episodes per start in a row (the GRPO group size; 1 for GAE).
@@ -121,14 +110,14 @@ class RefineEnvFactory:
 
     def __call__(self) -> TransformedEnv:
         env = DegradedArmEnv(image_size=self.image_size, max_episode_steps=self.max_episode_steps, render_every=self.chunk_size)
-        starts = EpisodeStarts(self.health.sampler([*self.seed, 0]), self.repeats, seed=[*self.seed, 1])
+        starts = EpisodeStarts(RandomHealth(self.health, seed=[*self.seed, 0]), self.repeats, seed=[*self.seed, 1])
         # PrivilegedState goes before MultiAction: transforms after it skip the chunk an episode ends in.
         return TransformedEnv(env, Compose(starts, PrivilegedState(), MultiAction.from_vla(stack_rewards=False)))
 
 
 def make_refine_env(
     num_envs: int,
-    health: RandomHealthSettings,
+    health: HealthDistribution,
     image_size: int,
     seed: Sequence[int],
     repeats: int = 1,

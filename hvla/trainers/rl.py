@@ -29,7 +29,8 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from hvla.envs.refine import PRIVILEGED_STATE_KEY, RandomHealthSettings, make_refine_env
+from hvla.envs.health_transforms import HealthDistribution
+from hvla.envs.refine import PRIVILEGED_STATE_KEY, make_refine_env
 from hvla.evaluation.plots import plot_learning_curve
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.modules.rl_heads import ChunkGaussian, ValueHead, make_chunk_actor, make_exploration_policy, make_value_operator
@@ -67,7 +68,7 @@ class RefineConfig:
     #: Coefficient c of the potential-based shaping c (gamma phi(s') - phi(s)), phi = -|bowl - plate| (m);
     #: ``"gae"`` only: group advantages would normalise return differences as small as physics noise to +-1.
     shaping_coef: float = 0.0
-    #: Health per episode: ``RandomHealth(num_degraded, weakness, continuous=True, healthy_probability)``.
+    #: Health per episode: a ``HealthDistribution`` with these fields and continuous weakness (see ``health``).
     num_degraded: tuple[int, ...] = (1, 2)
     weakness: tuple[float, float] = (0.2, 0.95)
     healthy_probability: float = 0.1
@@ -94,8 +95,11 @@ class RefineConfig:
         return cls(**{**values, **overrides})
 
     @property
-    def health(self) -> RandomHealthSettings:
-        return RandomHealthSettings(tuple(self.num_degraded), tuple(self.weakness), self.healthy_probability)
+    def health(self) -> HealthDistribution:
+        """The distribution each episode's health is drawn from."""
+        return HealthDistribution(
+            healthy_probability=self.healthy_probability, num_degraded=tuple(self.num_degraded), weakness=tuple(self.weakness), continuous=True
+        )
 
 
 class RLHeads(nn.Module):
