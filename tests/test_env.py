@@ -123,6 +123,32 @@ def test_degraded_joint_stays_in_its_shrunk_range(sim):
     assert trajectory[:, 3].min() > low - 5e-3 and trajectory[:, 3].max() < high + 5e-3
 
 
+def _joints_after_a_push(sim: ArmSim, steps: int = 20) -> np.ndarray:
+    """Reset healthy and push the arm far from home with one saturated command; return the joint trajectory."""
+    sim.reset(2, 0, np.ones(7))
+    return np.array([sim.step(np.array([-1.0, 1.0, -1.0, 0.5, 0.0, 0.0, -1.0])) and sim.data.qpos[:7].copy() for _ in range(steps)])
+
+
+@pytest.mark.parametrize("joint, weakness", [(0, 0.7), (1, 0.7), (4, 0.9), (5, 1.0)])
+def test_an_onset_moves_no_joint_faster_than_the_healthy_arm(sim, joint, weakness):
+    def fastest_joint_step(onset: np.ndarray | None) -> float:
+        """The largest per-step joint displacement over a push, then (after the onset) 10 zero commands."""
+        pushed = _joints_after_a_push(sim)
+        if onset is not None:
+            sim.set_health(onset)
+        held = np.array([sim.step(np.zeros(7)) and sim.data.qpos[:7].copy() for _ in range(10)])
+        return float(np.abs(np.diff(np.concatenate([pushed, held]), axis=0)).max())
+
+    assert fastest_joint_step(health_from_weakness(joint, weakness)) <= fastest_joint_step(None)
+
+
+def test_a_joint_failing_mid_episode_stays_where_it_failed(sim):
+    angle = _joints_after_a_push(sim)[-1, 1]
+    sim.set_health(health_from_weakness(1, 1.0))
+    np.testing.assert_allclose(sim.model.jnt_range[1], [angle, angle])
+    assert np.abs(_drive(sim, 20, seed=4)[:, 1] - angle).max() < 1e-3
+
+
 def test_motor_torque_scales_with_health(sim):
     health = np.array([1.0, 0.5, 1.0, 0.3, 1.0, 1.0, 0.0])
     sim.reset(2, 0, health)

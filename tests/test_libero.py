@@ -94,3 +94,13 @@ def test_libero_bad_options_name_the_problem():
         DegradedArmEnv(backend="libero", suite="libero_nope")
     with pytest.raises(ValueError, match="unknown cameras"):
         DegradedArmEnv(backend="libero", cameras=("frontview",))
+
+
+def test_an_onset_shrinks_the_range_around_the_angle_the_joint_has(env):
+    _reset(env, np.ones(7), init_state_id=1)
+    push = TensorDict(action=torch.tensor([0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0]), health=torch.ones(7))
+    for _ in range(5):
+        env.step(push)
+    angle = env.sim.data.qpos[1]
+    env.sim.set_health(health_from_weakness(1, 1.0))
+    np.testing.assert_allclose(env.sim.model.jnt_range[1], [angle, angle])

@@ -6,7 +6,8 @@ collection and evaluation run on it unchanged (``DegradedArmEnv(backend="libero"
 
 Health semantics are ours: robot joint j's motor gain is scaled by h_j (robosuite's OSC adds the
 gravity compensation into the same torque, so it weakens too) and its range shrinks towards the
-angle it had when the episode started; both are re-applied after every reset, because LIBERO's
+angle it had when the episode started (or, when its health changes mid-episode, towards its angle
+at that moment: see :func:`~hvla.envs.sim.updated_range_centres`); both are re-applied after every reset, because LIBERO's
 default hard reset rebuilds the MuJoCo model from XML. The order of a reset is LIBERO's
 evaluation protocol with health slotted in: (hard) reset, set the task's fixed init state,
 apply health, 10 no-op steps to let objects settle.
@@ -24,7 +25,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from hvla.envs.sim import GraspGeometry, checked_action, physics_ok, shrink_ranges
+from hvla.envs.sim import GraspGeometry, checked_action, physics_ok, shrink_ranges, updated_range_centres
 from hvla.health import NUM_JOINTS, validate_health
 from hvla.keys import ACTION_DIM, CAMERAS
 
@@ -87,7 +88,7 @@ class LiberoSim:
         self._env = None
         self.task_id: int | None = None
         self.health = np.ones(NUM_JOINTS)
-        self._home = np.zeros(NUM_JOINTS)
+        self._range_centres = np.zeros(NUM_JOINTS)
 
     # -- the simulator behind the current task -------------------------------------------------
     @property
@@ -144,11 +145,17 @@ class LiberoSim:
 
     # -- health -----------------------------------------------------------------------------
     def joint_ranges(self, health: np.ndarray) -> np.ndarray:
-        """The ranges under ``health``: shrunk towards the angles the episode started from."""
-        return shrink_ranges(self._nominal_range, self._home, health)
+        """The ranges under ``health``: shrunk towards the angles the episode started from (or, for a joint
+        whose health changed mid-episode, towards its angle at that moment)."""
+        return shrink_ranges(self._nominal_range, self._range_centres, health)
 
     def set_health(self, health: np.ndarray) -> None:
+        """Scale each motor's gain by h_j and shrink its range towards the angle it has now (h_j = 0 locks it there)."""
         health = validate_health(health)
+        self._range_centres = updated_range_centres(self._range_centres, self.data.qpos[self._joints], self.health, health)
+        self._apply_health(health)
+
+    def _apply_health(self, health: np.ndarray) -> None:
         self.health = health
         model = self.model
         model.jnt_range[self._joint_ids] = self.joint_ranges(health)
@@ -170,8 +177,8 @@ class LiberoSim:
             self.grasp = GraspGeometry.measure(self.model, self.data, self.target_body, self.plate_body)
         if self.config.fast_render:
             self._speed_up_rendering()
-        self._home = self.data.qpos[self._joints].copy()
-        self.set_health(health)
+        self._range_centres = self.data.qpos[self._joints].copy()
+        self._apply_health(health)
         for _ in range(SETTLE_STEPS):
             self._env.step(_SETTLE_ACTION)
 

@@ -86,10 +86,19 @@ def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
-def shrink_ranges(limits: np.ndarray, home: np.ndarray, health: np.ndarray) -> np.ndarray:
-    """Joint ranges [q0 + h (lo - q0), q0 + h (hi - q0)]: each [lo, hi] shrinks towards its home angle q0."""
-    home = np.asarray(home)[:, None]
-    return home + np.asarray(health)[:, None] * (np.asarray(limits) - home)
+def shrink_ranges(limits: np.ndarray, centre: np.ndarray, health: np.ndarray) -> np.ndarray:
+    """Joint ranges [c + h (lo - c), c + h (hi - c)]: each [lo, hi] shrinks towards the angle c (inside it)."""
+    centre = np.asarray(centre)[:, None]
+    return centre + np.asarray(health)[:, None] * (np.asarray(limits) - centre)
+
+
+def updated_range_centres(centres: np.ndarray, joint_angles: np.ndarray, old_health: np.ndarray, new_health: np.ndarray) -> np.ndarray:
+    """The angles the ranges shrink towards after a health change: the current angle of each joint whose health changed.
+
+    A joint whose health changes mid-episode keeps its angle inside its new range, so the limit
+    constraint never throws it back (a weakening motor does not move its joint); the others keep their ranges.
+    """
+    return np.where(np.asarray(new_health) != np.asarray(old_health), joint_angles, centres)
 
 
 def checked_action(action: np.ndarray) -> np.ndarray:
@@ -248,6 +257,7 @@ class ArmSim:
             MultiCameraRenderer(self.model, config.image_size, config.cameras) if config.cameras else None
         )
         self.health = np.ones(NUM_JOINTS)
+        self._range_centres = np.asarray(PANDA_HOME_QPOS, dtype=np.float64)
         self.task_id = 0
         self.num_tasks = NUM_TASKS
         self.init_states_per_task = load_init_states()["fixtures"].shape[1]
@@ -260,26 +270,33 @@ class ArmSim:
 
     # -- health -----------------------------------------------------------------------------
     def joint_ranges(self, health: np.ndarray) -> np.ndarray:
-        """The joint ranges under ``health``: the Panda's, shrunk towards the home posture."""
-        return shrink_ranges(PANDA_JOINT_LIMITS, PANDA_HOME_QPOS, health)
+        """The joint ranges under ``health``: the Panda's, shrunk towards the home posture (or, for a joint
+        whose health changed mid-episode, towards its angle at that moment)."""
+        return shrink_ranges(PANDA_JOINT_LIMITS, self._range_centres, health)
 
     def set_health(self, health: np.ndarray) -> None:
-        """Scale each motor's torque by h_j and shrink its range towards home (h_j = 0 locks it)."""
+        """Scale each motor's torque by h_j and shrink its range towards the angle it has now (h_j = 0 locks it there)."""
         health = validate_health(health)
+        self._range_centres = updated_range_centres(self._range_centres, self.data.qpos[:NUM_JOINTS], self.health, health)
+        self._apply_health(health)
+
+    def _apply_health(self, health: np.ndarray) -> None:
         self.health = health
         self.model.jnt_range[:NUM_JOINTS] = self.joint_ranges(health)
         self.model.actuator_gainprm[:NUM_JOINTS, 0] = self._gear * health
 
     # -- episode ----------------------------------------------------------------------------
     def reset(self, task_id: int, init_state_id: int, health: np.ndarray) -> None:
-        """Load a task's init state with the arm at home and the given health."""
+        """Load a task's init state with the arm at home and the given health (ranges shrunk towards home)."""
         if not 0 <= task_id < NUM_TASKS:
             raise ValueError(f"task_id must be in 0..{NUM_TASKS - 1}, got {task_id}")
         init_states = load_init_states()
         if not 0 <= init_state_id < self.init_states_per_task:
             raise ValueError(f"init_state_id must be in 0..{self.init_states_per_task - 1}, got {init_state_id}")
-        self.set_health(health)
+        health = validate_health(health)
         self.task_id = task_id
+        self._range_centres = np.asarray(PANDA_HOME_QPOS, dtype=np.float64)
+        self._apply_health(health)
         mujoco.mj_resetData(self.model, self.data)
         data = self.data
         data.qpos[:NUM_JOINTS] = PANDA_HOME_QPOS
