@@ -46,7 +46,10 @@ class ChunkedPolicy(TensorDictModuleBase):
         batch = tensordict.batch_size
         is_init = tensordict.get(self.init_key, None)
         if is_init is None:
-            raise KeyError(f"ChunkedPolicy needs {self.init_key!r}: add torchrl's InitTracker to the env")
+            raise KeyError(
+                f"ChunkedPolicy needs {self.init_key!r} in its input to know where episodes start (nothing else "
+                "marks a reset): add torchrl.envs.InitTracker() to the env, e.g. TransformedEnv(env, InitTracker())"
+            )
         replan = is_init.reshape(batch)
         if self._chunk is None or self._chunk.shape[: len(batch)] != batch:
             replan = torch.ones(batch, dtype=torch.bool)
