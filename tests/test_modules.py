@@ -3,6 +3,8 @@ checkpoints, the Qwen2 backbone from a local tiny checkpoint, and rollouts in a 
 
 import dataclasses
 import json
+import os
+import threading
 
 import numpy as np
 import pytest
@@ -430,40 +432,86 @@ def test_missing_weights_file_is_named(tmp_path):
         HealthConditionedVLA.from_pretrained(tmp_path)
 
 
-@pytest.mark.parametrize("failing_step", ["weights", "config", "rename"])
+@pytest.mark.parametrize("failing_step", ["weights write", "weights rename", "config rename"])
 def test_interrupted_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch, failing_step):
-    import pathlib
-
     import hvla.modules.policy as policy_module
 
     old = tiny_policy(seed=0)
     old.save_pretrained(tmp_path)
     data = observation(2)
     expected = old(data.clone())[ACTION_CHUNK_KEY]
+    real_replace = policy_module.os.replace
 
-    def crash_after_partial_write(path):
-        open(path, "wb").write(b"partial")
+    def interrupt(*args):
         raise KeyboardInterrupt
 
-    if failing_step == "weights":
-        monkeypatch.setattr(policy_module, "save_file", lambda tensors, path: crash_after_partial_write(path))
-    elif failing_step == "config":
-        monkeypatch.setattr(pathlib.Path, "write_text", lambda path, text: crash_after_partial_write(path))
-    else:
-        real_replace = policy_module.os.replace
-
-        def crash_on_config_rename(source, target):
-            if str(target).endswith("config.json"):
+    def crash_on_rename_to(suffix):
+        def replace(source, target):
+            if str(target).endswith(suffix):
                 raise KeyboardInterrupt
             real_replace(source, target)
 
-        monkeypatch.setattr(policy_module.os, "replace", crash_on_config_rename)
+        return replace
+
+    if failing_step == "weights write":  # the temp file holds the bytes, not yet flushed
+        monkeypatch.setattr(policy_module.os, "fsync", interrupt)
+    else:
+        suffix = ".safetensors" if failing_step == "weights rename" else "config.json"
+        monkeypatch.setattr(policy_module.os, "replace", crash_on_rename_to(suffix))
     with pytest.raises(KeyboardInterrupt):
         tiny_policy(seed=1).save_pretrained(tmp_path)
     monkeypatch.undo()
 
     assert not list(tmp_path.glob(".*tmp*"))
     assert torch.equal(HealthConditionedVLA.from_pretrained(tmp_path)(data)[ACTION_CHUNK_KEY], expected)
+
+
+def test_checkpoint_files_get_the_usual_mode(tmp_path):
+    previous = os.umask(0o027)
+    try:
+        tiny_policy().save_pretrained(tmp_path)
+    finally:
+        os.umask(previous)
+    modes = {path.name: path.stat().st_mode & 0o777 for path in tmp_path.iterdir()}
+    assert set(modes.values()) == {0o640}, modes  # 0666 less the umask, weights and config alike
+
+
+@pytest.mark.parametrize("damage", ["flip a byte", "truncate"])
+def test_corrupt_weights_fail_naming_the_file(tmp_path, damage):
+    tiny_policy().save_pretrained(tmp_path)
+    weights = next(tmp_path.glob("model-*.safetensors"))
+    data = bytearray(weights.read_bytes())
+    if damage == "flip a byte":
+        data[len(data) // 2] ^= 0x01
+    else:
+        del data[len(data) // 2 :]
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=rf"{weights.name} is corrupt"):
+        HealthConditionedVLA.from_pretrained(tmp_path)
+
+
+def test_a_load_racing_saves_gets_one_checkpoint_whole(tmp_path):
+    policies = [tiny_policy(seed=0), tiny_policy(seed=1)]
+    probe = "module.proprio_projector.module.fc1.weight"
+    expected = [p.state_dict()[probe] for p in policies]
+    policies[0].save_pretrained(tmp_path)
+    stop = threading.Event()
+
+    def keep_saving() -> None:
+        for index in range(10_000):
+            if stop.is_set():
+                return
+            policies[index % 2].save_pretrained(tmp_path)
+
+    saver = threading.Thread(target=keep_saving)
+    saver.start()
+    try:
+        for _ in range(100):
+            loaded = HealthConditionedVLA.from_pretrained(tmp_path).state_dict()[probe]
+            assert any(torch.equal(loaded, weights) for weights in expected)
+    finally:
+        stop.set()
+        saver.join()
 
 
 # -- Qwen2 backbone from a local checkpoint -----------------------------------------------------

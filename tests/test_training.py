@@ -132,6 +132,16 @@ def test_training_reads_datasets_aggregated_with_concat_dataset(dataset_root, tm
     assert result.steps == 4 and math.isfinite(result.final_loss)
 
 
+@pytest.mark.parametrize("residual", [False, True])
+def test_from_base_is_in_eval_mode_with_only_the_new_parts_trainable(dataset_root, tmp_path, residual):
+    _base(dataset_root).save_pretrained(tmp_path / "base")
+    policy = HealthConditionedVLA.from_base(tmp_path / "base", health_residual=residual)
+    assert not any(module.training for module in policy.modules())
+    new_parts = ("health_projector", "health_residual") if residual else ("health_projector",)
+    trainable = {name for name, p in policy.named_parameters() if p.requires_grad}
+    assert trainable == {name for name, _ in policy.named_parameters() if name.split(".")[1] in new_parts}
+
+
 def test_finetuning_changes_only_the_projector_and_queries(dataset_root, tmp_path):
     base_dir = tmp_path / "base"
     _base(dataset_root).save_pretrained(base_dir)
@@ -151,7 +161,8 @@ def test_a_residual_from_a_base_starts_as_the_base_and_trains_alone(dataset_root
     policy = HealthConditionedVLA.from_base(base_dir, health_residual=True).eval()
     batch = batch_to_tensordict(next(iter(make_dataloader(open_training_dataset(dataset_root), batch_size=4, shuffle=False))))
     batch[HEALTH_KEY][:, 5] = 0.5
-    assert torch.equal(policy(batch.clone())[NORMALIZED_CHUNK_KEY], base(batch.clone())[NORMALIZED_CHUNK_KEY])
+    with torch.no_grad():  # one attention kernel for both (a frozen model with grad enabled takes PyTorch's fused one)
+        assert torch.equal(policy(batch.clone())[NORMALIZED_CHUNK_KEY], base(batch.clone())[NORMALIZED_CHUNK_KEY])
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     config = TrainConfig(steps=6, clip_action_targets=False, **CONFIG)
     train(policy, open_training_dataset(dataset_root), config, tmp_path / "run", trainable=["health_residual"])

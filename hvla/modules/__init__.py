@@ -19,6 +19,8 @@ from hvla.modules.policy import (
     PROPRIO_TOKEN_KEY,
     TASK_FEATURES_KEY,
     HealthConditionedVLA,
+    read_checkpoint,
+    weights_digest,
 )
 from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector, VisionProjector, validate_health_batch
 
@@ -49,5 +51,7 @@ __all__ = [
     "STATE_STATS_KEY",
     "TASK_FEATURES_KEY",
     "VisionProjector",
+    "read_checkpoint",
     "validate_health_batch",
+    "weights_digest",
 ]

@@ -31,14 +31,15 @@ dataset batch overwrites that batch's ("vla_action", "chunk"): read the target f
 import hashlib
 import json
 import os
+import re
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load, save
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
@@ -67,6 +68,10 @@ def augmented_image_key(camera: str) -> NestedKey:
 PAPER_TRAINABLE_GROUPS: tuple[str, ...] = ("health_projector", "action_queries")
 CONFIG_FILE = "config.json"
 FORMAT_VERSION = 1
+#: Hex digits of the weights' SHA-256 in their file name, ``model-<digest>.safetensors``.
+DIGEST_LENGTH = 12
+_WEIGHTS_FILE = re.compile(rf"model-([0-9a-f]{{{DIGEST_LENGTH}}})\.safetensors")
+_LOAD_ATTEMPTS = 5
 
 
 class HealthConditionedVLA(TensorDictSequential):
@@ -183,68 +188,66 @@ class HealthConditionedVLA(TensorDictSequential):
 
     # -- checkpoints ------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> None:
-        """Write ``config.json`` and the weights (normalisation statistics included) to ``directory``.
+        """Write the weights (normalisation statistics included) and ``config.json`` to ``directory``.
 
-        Atomic: the weights go to a file named after a hash of its bytes, then ``config.json``,
-        which names that file, replaces the old one by rename. An interrupted save leaves the
-        previous checkpoint loadable; weight files no longer named are removed afterwards. The
-        same weights always give the same files, so a checksum of the directory identifies them.
+        Atomic, and safe beside concurrent readers: the weights go to a temp sibling, are flushed
+        to disk and renamed to ``model-<digest>.safetensors`` (the first 12 hex digits of their
+        SHA-256), then ``config.json``, which names that file, replaces the old one the same way.
+        A reader sees the old checkpoint or the new one whole; an interrupted save leaves the
+        previous one loadable. Weight files no longer named are removed last. Files get the
+        usual mode (0666 less the umask). The same weights always give the same files.
         """
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         tensors = {name: value.detach().cpu().contiguous() for name, value in self.state_dict().items()}
-        temp = directory / f".weights.tmp-{uuid.uuid4().hex[:8]}"
-        try:
-            save_file(tensors, temp)
-            _flush_to_disk(temp)
-            weights_file = f"model-{_file_digest(temp)[:12]}.safetensors"
-            os.replace(temp, directory / weights_file)
-        finally:
-            temp.unlink(missing_ok=True)
+        data = save(tensors)
+        weights_file = f"model-{hashlib.sha256(data).hexdigest()[:DIGEST_LENGTH]}.safetensors"
+        _write_atomically(directory / weights_file, data)
         manifest = {"format_version": FORMAT_VERSION, "weights_file": weights_file, "config": self.config.to_dict()}
-        _write_atomically(directory / CONFIG_FILE, lambda path: path.write_text(json.dumps(manifest, indent=2)))
+        _write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
         for stale in directory.glob("model-*.safetensors"):
             if stale.name != weights_file:
-                stale.unlink()
+                stale.unlink(missing_ok=True)
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike) -> "HealthConditionedVLA":
-        """Load a ``save_pretrained`` checkpoint, in eval mode; mismatches raise ValueError naming them."""
-        directory = Path(directory)
-        manifest_path = directory / CONFIG_FILE
-        if not manifest_path.is_file():
-            raise FileNotFoundError(f"no {CONFIG_FILE} in {directory}")
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{manifest_path} is not valid JSON: {err}") from err
-        if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{manifest_path}: expected format_version {FORMAT_VERSION}")
-        model = cls(HealthVLAConfig.from_dict(manifest.get("config")))
-        weights_path = directory / str(manifest.get("weights_file"))
-        if not weights_path.is_file():
-            raise FileNotFoundError(f"{manifest_path} names weights {weights_path.name}, which do not exist")
-        model.load_checked_state_dict(load_file(weights_path), source=str(weights_path))
+    def from_pretrained(cls, directory: str | os.PathLike, weights_digest: str | None = None) -> "HealthConditionedVLA":
+        """Load a ``save_pretrained`` checkpoint, in eval mode.
+
+        The weights' SHA-256 is checked against their file name (a corrupt file raises ValueError
+        naming it); ``weights_digest`` (see :func:`weights_digest`) also demands those exact
+        weights. A save running meanwhile is waited for. Mismatches raise ValueError naming them.
+        """
+        manifest, tensors = read_checkpoint(directory)
+        if weights_digest is not None and _digest_of(manifest, Path(directory)) != weights_digest:
+            raise ValueError(
+                f"{directory} now holds other weights ({manifest['weights_file']}) than {weights_digest}: "
+                "it was re-saved since it was chosen"
+            )
+        model = cls(HealthVLAConfig.from_dict(manifest["config"]))
+        model.load_checked_state_dict(tensors, source=str(Path(directory) / manifest["weights_file"]))
         return model.eval()
 
     @classmethod
     def from_base(cls, base_directory: str | os.PathLike, **overrides: Any) -> "HealthConditionedVLA":
-        """A health-conditioned model initialised from a health-blind base checkpoint.
+        """A health-conditioned model initialised from a health-blind base checkpoint, in eval mode.
 
         Every base weight (and its normalisation statistics) is copied; the new Health Projector
         (and ``HealthResidual``, with ``health_residual=True``) starts at zero, so the result
-        predicts exactly what the base does. ``overrides`` change
-        fields of the config (e.g. ``health_hidden_dim``, ``image_crop_area``).
+        predicts exactly what the base does. Like ``from_pretrained`` it is in eval mode; only
+        the new parts (``health_projector``, ``health_residual``) are trainable (``set_trainable``
+        or ``hvla.trainers.train(trainable=...)`` choose others). ``overrides`` change fields of
+        the config (e.g. ``health_hidden_dim``, ``image_crop_area``).
         """
         base = cls.from_pretrained(base_directory)
         if base.config.use_health:
             raise ValueError(f"{base_directory} is already health-conditioned; load it with from_pretrained")
         config = HealthVLAConfig.from_dict({**base.config.to_dict(), **overrides, "use_health": True})
         model = cls(config)
-        new_stages = ("module.health_projector.", "module.health_residual.")
-        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(new_stages)}
+        new_stages = [name for name in ("health_projector", "health_residual") if name in model.module]
+        fresh = {k: v for k, v in model.state_dict().items() if k.startswith(tuple(f"module.{n}." for n in new_stages))}
         model.load_checked_state_dict({**base.state_dict(), **fresh}, source=str(base_directory))
-        return model
+        model.set_trainable(new_stages)
+        return model.eval()
 
     def load_checked_state_dict(self, tensors: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
         """``load_state_dict`` that first lists every missing, unexpected and mis-shaped entry."""
@@ -274,26 +277,82 @@ def _preview(items: list[str], limit: int = 5) -> str:
     return f"[{shown}{f', ... ({len(items)} in all)' if len(items) > limit else ''}]"
 
 
-def _file_digest(path: Path) -> str:
-    """SHA-256 of a file's bytes, read in blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+def weights_digest(directory: str | os.PathLike) -> str:
+    """The digest that names a ``save_pretrained`` directory's weights (read from its ``config.json``)."""
+    return _digest_of(_read_manifest(Path(directory)), Path(directory))
 
 
-def _flush_to_disk(path: Path) -> None:
-    with open(path, "rb+") as handle:
-        os.fsync(handle.fileno())
+def read_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """The manifest (``config.json``) and the verified weights of a ``save_pretrained`` directory.
+
+    The weights are read once, hashed and parsed from the same bytes, so what loads is what was
+    checked. When the named file vanishes because a concurrent save replaced it, the new
+    manifest is read and loaded instead (a few tries).
+    """
+    directory = Path(directory)
+    for _ in range(_LOAD_ATTEMPTS):
+        manifest = _read_manifest(directory)
+        weights_path = directory / manifest["weights_file"]
+        try:
+            data = weights_path.read_bytes()
+        except FileNotFoundError:
+            if _read_manifest(directory)["weights_file"] != manifest["weights_file"]:
+                continue  # a save published other weights meanwhile
+            raise FileNotFoundError(f"{directory / CONFIG_FILE} names weights {weights_path.name}, which do not exist") from None
+        digest = hashlib.sha256(data).hexdigest()[:DIGEST_LENGTH]
+        if digest != _digest_of(manifest, directory):
+            raise ValueError(
+                f"{weights_path} is corrupt: its SHA-256 begins {digest}, not the digest in its name; "
+                "save or copy the checkpoint again"
+            )
+        return manifest, load(data)
+    raise RuntimeError(f"{directory} was re-saved {_LOAD_ATTEMPTS} times while loading it; load it once the saves stop")
 
 
-def _write_atomically(path: Path, write: Callable[[Path], Any]) -> None:
-    """Write via ``write(temp path)``, flush to disk, then rename onto ``path``."""
+def _read_manifest(directory: Path) -> dict[str, Any]:
+    path = directory / CONFIG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no {CONFIG_FILE} in {directory} (not a save_pretrained directory)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not valid JSON: {err}") from err
+    if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: expected format_version {FORMAT_VERSION}")
+    if not isinstance(manifest.get("config"), dict):
+        raise ValueError(f"{path} holds no model config")
+    return manifest
+
+
+def _digest_of(manifest: dict[str, Any], directory: Path) -> str:
+    match = _WEIGHTS_FILE.fullmatch(str(manifest.get("weights_file")))
+    if match is None:
+        raise ValueError(
+            f"{directory / CONFIG_FILE}: weights_file {manifest.get('weights_file')!r} is not model-<digest>.safetensors"
+        )
+    return match.group(1)
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temp sibling (mode 0666 less the umask), flush it to disk, rename it onto
+    ``path`` and flush the directory entry."""
     temp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
-        write(temp)
-        _flush_to_disk(temp)
+        descriptor = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        with os.fdopen(descriptor, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
         os.replace(temp, path)
     finally:
         temp.unlink(missing_ok=True)
+    sync_directory(path.parent)
+
+
+def sync_directory(directory: Path) -> None:
+    """Flush a directory's entries (renames, new files) to disk."""
+    descriptor = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
