@@ -1,44 +1,68 @@
-"""Training checkpoints shared by every trainer: write, publish atomically, find, resume.
+"""Training checkpoints shared by every trainer: write, publish durably, find, verify, resume.
 
 A checkpoint is a directory ``<output_dir>/checkpoints/<name>/`` holding the policy
-(``save_pretrained``), optional extra modules as safetensors files, and ``trainer_state.pt``
-(step, settings, optimiser, RNG, history). It is written into a staging directory and published
-by atomically replacing the pointer file ``<output_dir>/latest``, so an interrupted save never
-damages the previous checkpoint.
+(``save_pretrained``), optional extra modules as safetensors files, ``trainer_state.pt`` (step,
+settings, optimiser, RNG, history) and ``checksums.json`` (the SHA-256 of every other file). It
+is written into a staging directory, flushed to disk, renamed into place and published by
+atomically replacing the pointer file ``<output_dir>/latest``; the previous checkpoint is kept
+until the next one is published (the newest ``KEEP`` stay). Loading verifies every file: a
+damaged latest checkpoint (or a garbled ``latest``) falls back to the previous one with a
+warning, and when none is intact the error names each damaged file.
 """
 
+import hashlib
 import json
 import os
+import pickle
 import shutil
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError
+from safetensors.torch import load, save_file
 from torch import nn
 
-from hvla.modules import HealthConditionedVLA
+from hvla.modules import HealthConditionedVLA, read_checkpoint
+from hvla.modules.policy import sync_directory
 
 TRAINER_STATE = "trainer_state.pt"
+CHECKSUMS = "checksums.json"
+#: Published checkpoints kept: the latest and the one before it.
+KEEP = 2
+
+
+class CorruptCheckpointError(ValueError):
+    """A checkpoint file is missing, truncated or does not match its recorded checksum."""
 
 
 def publish_checkpoint(output_dir: Path, name: str, write: Callable[[Path], None]) -> Path:
-    """Write a checkpoint with ``write(directory)`` into a staging directory, move it to
-    ``checkpoints/<name>``, then point ``latest`` at it by an atomic rename; older ones go."""
+    """Write a checkpoint with ``write(directory)`` into a staging directory, record its checksums,
+    flush it to disk, move it to ``checkpoints/<name>``, point ``latest`` at it by an atomic rename,
+    then remove all but the newest ``KEEP``. Names must sort in publication order (zero-padded steps)."""
     checkpoints = output_dir / "checkpoints"
     staging = checkpoints / f".{name}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     write(staging)
+    checksums = {path.name: _file_digest(path) for path in sorted(staging.iterdir()) if path.is_file()}
+    (staging / CHECKSUMS).write_text(json.dumps(checksums, indent=2))
+    for path in staging.iterdir():
+        _sync_file(path)
+    sync_directory(staging)
     final = checkpoints / name
     shutil.rmtree(final, ignore_errors=True)
     os.replace(staging, final)
+    sync_directory(checkpoints)
     pointer = output_dir / ".latest.tmp"
     pointer.write_text(name)
+    _sync_file(pointer)
     os.replace(pointer, output_dir / "latest")
-    for old in checkpoints.iterdir():
-        if old.name != name and not old.name.startswith("."):
+    sync_directory(output_dir)
+    for old in _published(checkpoints)[KEEP:]:
+        if old.name != name:
             shutil.rmtree(old, ignore_errors=True)
     return final
 
@@ -62,9 +86,12 @@ def save_checkpoint(
 
 
 def latest_checkpoint(output_dir: str | os.PathLike) -> Path | None:
-    """The checkpoint directory ``output_dir/latest`` names, or None before the first one."""
-    pointer = Path(output_dir) / "latest"
-    return Path(output_dir) / "checkpoints" / pointer.read_text().strip() if pointer.is_file() else None
+    """The checkpoint directory ``output_dir/latest`` names, or None before the first one.
+
+    A ``latest`` that names no checkpoint falls back to the newest one present, with a warning.
+    """
+    candidates = _candidates(Path(output_dir))
+    return candidates[0] if candidates else None
 
 
 def load_checkpoint(
@@ -73,20 +100,35 @@ def load_checkpoint(
     modules: Mapping[str, nn.Module] | None = None,
     check: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any] | None:
-    """Load the latest checkpoint's weights into ``policy`` and ``modules``; returns its trainer state (None: no checkpoint).
+    """Load the newest intact checkpoint's weights into ``policy`` and ``modules``; returns its trainer
+    state (None: no checkpoint yet).
 
+    Every file is verified first; a damaged checkpoint is skipped for the previous one with a
+    warning, and :class:`CorruptCheckpointError` names the damage when none is intact.
     ``check(state)`` runs before any weight is loaded (e.g. :func:`check_same_settings`).
     """
-    checkpoint = latest_checkpoint(output_dir)
-    if checkpoint is None:
-        return None
-    state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
-    if check is not None:
-        check(state)
-    load_policy_weights(policy, checkpoint)
-    for filename, module in (modules or {}).items():
-        module.load_state_dict(load_file(checkpoint / filename))
-    return state
+    output_dir = Path(output_dir)
+    damaged = []
+    for checkpoint in _candidates(output_dir):
+        try:
+            state, policy_weights, module_weights = _read_verified(checkpoint, modules or {})
+        except CorruptCheckpointError as err:
+            damaged.append(str(err))
+            continue
+        if damaged:
+            warnings.warn(f"{'; '.join(damaged)}: resuming from the previous checkpoint {checkpoint}", stacklevel=2)
+        if check is not None:
+            check(state)
+        policy.load_checked_state_dict(policy_weights, source=str(checkpoint))
+        for filename, module in (modules or {}).items():
+            module.load_state_dict(module_weights[filename])
+        return state
+    if damaged:
+        raise CorruptCheckpointError(
+            f"no intact checkpoint in {output_dir}: {'; '.join(damaged)}. Restore the files, or delete "
+            f"{output_dir / 'checkpoints'} and {output_dir / 'latest'} to train from the start"
+        )
+    return None
 
 
 def check_same_settings(output_dir: Path, saved: dict, current: dict, free: Sequence[str]) -> None:
@@ -98,6 +140,65 @@ def check_same_settings(output_dir: Path, saved: dict, current: dict, free: Sequ
 
 
 def load_policy_weights(policy: HealthConditionedVLA, checkpoint: Path) -> None:
-    """Load a checkpoint directory's weights into ``policy`` (checked against its config)."""
-    manifest = json.loads((checkpoint / "config.json").read_text())
-    policy.load_checked_state_dict(load_file(checkpoint / manifest["weights_file"]), source=str(checkpoint))
+    """Load a checkpoint directory's verified weights into ``policy`` (checked against its config)."""
+    policy.load_checked_state_dict(read_checkpoint(checkpoint)[1], source=str(checkpoint))
+
+
+def _published(checkpoints: Path) -> list[Path]:
+    """Published checkpoint directories, newest (by name) first."""
+    if not checkpoints.is_dir():
+        return []
+    return sorted((p for p in checkpoints.iterdir() if p.is_dir() and not p.name.startswith(".")), reverse=True)
+
+
+def _candidates(output_dir: Path) -> list[Path]:
+    """The checkpoint ``latest`` names, then the other published ones, newest first."""
+    pointer = output_dir / "latest"
+    published = _published(output_dir / "checkpoints")
+    if not pointer.is_file() and not published:
+        return []
+    name = pointer.read_bytes().decode(errors="replace").strip() if pointer.is_file() else None
+    named = [p for p in published if p.name == name]
+    if not named:
+        fallback = f"falling back to {published[0]}" if published else "no checkpoint is left"
+        problem = f"names no checkpoint ({name[:40]!r})" if name is not None else "is missing"
+        warnings.warn(f"{pointer} {problem}: {fallback}", stacklevel=3)
+    return named + [p for p in published if p.name != name]
+
+
+def _read_verified(
+    checkpoint: Path, modules: Mapping[str, nn.Module]
+) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, dict[str, torch.Tensor]]]:
+    """Trainer state, policy weights and module weights of ``checkpoint``, each file verified."""
+    try:
+        checksums = json.loads((checkpoint / CHECKSUMS).read_text())
+    except FileNotFoundError:
+        checksums = {}  # written before checkpoints recorded checksums: the weights' own digest still holds
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CorruptCheckpointError(f"{checkpoint / CHECKSUMS} is unreadable ({err})") from err
+    for filename, digest in checksums.items():
+        path = checkpoint / filename
+        if not path.is_file():
+            raise CorruptCheckpointError(f"{path} is missing")
+        if _file_digest(path) != digest:
+            raise CorruptCheckpointError(f"{path} does not match its checksum in {CHECKSUMS} (truncated or altered)")
+    try:
+        state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
+        policy_weights = read_checkpoint(checkpoint)[1]
+        module_weights = {filename: load((checkpoint / filename).read_bytes()) for filename in modules}
+    except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError, SafetensorError) as err:
+        raise CorruptCheckpointError(f"{checkpoint} is unreadable: {err}") from err
+    return state, policy_weights, module_weights
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _sync_file(path: Path) -> None:
+    with open(path, "rb") as handle:
+        os.fsync(handle.fileno())
