@@ -89,6 +89,10 @@ class DegradedArmEnv(EnvBase):
     ``num_envs=N`` makes a batched env (batch_size ``[N]``) that steps N simulations in one call,
     in this process: TorchRL's per-call TensorDict work (about 1 ms, more than our physics) is
     then shared by N env steps. Episodes end and reset independently (``"_reset"``).
+
+    Actions outside [-1, 1] are clipped to it before the controller reads them (as LIBERO's
+    controllers clip); a wrong shape or a NaN/inf action raises ValueError. An episode key given
+    as None in the reset TensorDict (e.g. ``health=None``) means the default, as if left out.
     """
 
     batch_locked = True
@@ -212,6 +216,9 @@ class DegradedArmEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         count = len(self.sims)
         action = tensordict.get("action")
+        if action.shape != self.action_spec.shape:
+            raise ValueError(f"action must have shape {tuple(self.action_spec.shape)} (eef delta position, "
+                             f"delta axis-angle, gripper), got {tuple(action.shape)}")
         if not torch.isfinite(action).all():
             raise ValueError(f"action must be finite, got {action.tolist()}")
         actions = action.detach().cpu().numpy().reshape(count, ACTION_DIM)
@@ -239,10 +246,15 @@ class DegradedArmEnv(EnvBase):
 
     # -- helpers ------------------------------------------------------------------------------
     def _episode_values(self, tensordict: TensorDictBase | None, key: str) -> np.ndarray | None:
-        """``tensordict[key]`` as a numpy array with one row per simulation, or None if absent."""
+        """``tensordict[key]`` as a numpy array with one row per simulation, or None if absent (or None)."""
         if tensordict is None or key not in tensordict.keys():
             return None
-        value = tensordict.get(key).detach().cpu().numpy()
+        value = tensordict.get(key)
+        if not isinstance(value, torch.Tensor):
+            if getattr(value, "data", value) is None:
+                return None
+            raise ValueError(f"{key!r} in the TensorDict must be a tensor (or None for the default), got {value!r}")
+        value = value.detach().cpu().numpy()
         return value.reshape(len(self.sims), *value.shape[len(self.batch_size) :])
 
     def _observation(self, success: np.ndarray, rendering: np.ndarray) -> TensorDict:

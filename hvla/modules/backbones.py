@@ -14,6 +14,7 @@ queries take the place of VLA-Adapter's 64 placeholder tokens at the end of the 
 """
 
 import re
+import warnings
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +26,11 @@ from torch import nn
 from hvla.keys import CAMERAS
 from hvla.modules.configs import BackboneConfig, CompactBackboneConfig, Qwen2BackboneConfig
 from hvla.modules.projectors import VisionProjector
+
+#: A word: a run of Unicode letters and digits.
+_WORD = re.compile(r"[^\W_]+")
+#: How far a float image may stray outside [0, 1] (round-off of the crop's resampling).
+_FLOAT_IMAGE_SLACK = 1e-3
 
 
 def instruction_strings(instruction: Any, count: int) -> list[str]:
@@ -51,8 +57,8 @@ def _flatten_batch(images: torch.Tensor) -> torch.Tensor:
 class PatchEncoder(nn.Module):
     """ViT-style patch embedding shared by the cameras, with per-camera and per-patch embeddings.
 
-    Images are scaled to [-1, 1] (uint8 / 255, or float assumed in [0, 1]); output
-    [N, cameras * patches, width] in ``CAMERAS`` order.
+    Images are scaled to [-1, 1] (uint8 / 255, or float in [0, 1]: a float image outside it,
+    e.g. 0..255, raises ValueError); output [N, cameras * patches, width] in ``CAMERAS`` order.
     """
 
     def __init__(self, image_size: int, patch_size: int, width: int) -> None:
@@ -70,29 +76,50 @@ class PatchEncoder(nn.Module):
                     f"{name} image must be [..., 3, {self.image_size}, {self.image_size}], got {tuple(image.shape)}"
                 )
             pixels = image.to(self.proj.weight.device)
-            pixels = pixels.float() / 255 if pixels.dtype == torch.uint8 else pixels.to(self.proj.weight.dtype)
+            if pixels.dtype == torch.uint8:
+                pixels = pixels.float() / 255
+            else:
+                pixels = pixels.to(self.proj.weight.dtype)
+                low, high = pixels.aminmax()
+                if not (low >= -_FLOAT_IMAGE_SLACK and high <= 1 + _FLOAT_IMAGE_SLACK):  # False for NaN too
+                    raise ValueError(
+                        f"{name} image: float images must lie in [0, 1] (uint8 for 0..255), got values in "
+                        f"[{float(low):g}, {float(high):g}]"
+                    )
             patches = self.proj(2 * pixels - 1).flatten(2).transpose(1, 2)
             tokens.append(patches + self.patch_position + self.camera_embedding[camera])
         return torch.cat(tokens, dim=1)
 
 
 class HashingTokenizer:
-    """Lower-cased words -> ids 1..vocab_size-1 by CRC32, padded with 0 to exactly ``max_tokens``.
+    """Lower-cased words -> ids 1..vocab_size-1 by CRC32 of their UTF-8 bytes, padded with 0 to
+    exactly ``max_tokens``.
 
-    Needs no vocabulary or download, is deterministic across processes (unlike ``hash``) and
-    defined for unseen words; distinct words may collide, rarely at 4096 buckets. The fixed
-    length makes every element's sequence independent of its batch, with no attention mask.
+    A word is a run of Unicode letters and digits, so any script tokenizes (ASCII text splits as
+    ``[a-z0-9]+`` does). Needs no vocabulary or download, is deterministic across processes
+    (unlike ``hash``) and defined for unseen words; distinct words may collide, rarely at 4096
+    buckets. The fixed length makes every element's sequence independent of its batch, with no
+    attention mask. Words past ``max_tokens`` are dropped, with a warning once per instruction.
     """
 
     def __init__(self, vocab_size: int, max_tokens: int) -> None:
         self.vocab_size = vocab_size
         self.max_tokens = max_tokens
+        self._truncated: set[str] = set()
 
     def __call__(self, texts: Sequence[str], device: torch.device) -> torch.Tensor:
-        """Token ids [len(texts), max_tokens]; longer texts are truncated."""
+        """Token ids [len(texts), max_tokens]; longer texts are truncated (see the class docstring)."""
         ids = torch.zeros(len(texts), self.max_tokens, dtype=torch.long)
         for index, text in enumerate(texts):
-            words = re.findall(r"[a-z0-9]+", text.lower())[: self.max_tokens]
+            words = _WORD.findall(text.lower())
+            if len(words) > self.max_tokens and text not in self._truncated:
+                self._truncated.add(text)
+                warnings.warn(
+                    f"instruction {text!r} has {len(words)} words; the backbone reads the first "
+                    f"{self.max_tokens} (max_instruction_tokens)",
+                    stacklevel=2,
+                )
+            words = words[: self.max_tokens]
             ids[index, : len(words)] = torch.tensor(
                 [1 + zlib.crc32(word.encode()) % (self.vocab_size - 1) for word in words], dtype=torch.long
             )

@@ -29,7 +29,10 @@ def validate_health_batch(health: torch.Tensor) -> None:
 
 
 class ProprioProjector(nn.Module):
-    """Proprio state (normalised, [..., 8]) -> one token of width d: Linear -> GELU -> Linear."""
+    """Proprio state (normalised, [..., 8]) -> one token of width d: Linear -> GELU -> Linear.
+
+    A NaN or inf state raises ValueError (it would turn the whole chunk into NaN).
+    """
 
     def __init__(self, state_dim: int, width: int) -> None:
         super().__init__()
@@ -38,6 +41,8 @@ class ProprioProjector(nn.Module):
         self.fc2 = nn.Linear(width, width)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
+        if not torch.isfinite(state).all():
+            raise ValueError(f"observation.state must be finite, got {int((~torch.isfinite(state)).sum())} NaN or inf value(s)")
         return self.fc2(self.act(self.fc1(state)))
 
 

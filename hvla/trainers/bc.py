@@ -13,16 +13,18 @@ logger, CSV by default), ``loss_curve.png``.
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils.data import Sampler
+from torch.utils.data import ConcatDataset, Dataset, Sampler
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from hvla.data import batch_to_tensordict, make_dataloader
+from hvla.data import batch_to_tensordict, make_dataloader, read_episode_metadata
+from hvla.data.features import META_SUCCESS
 from hvla.evaluation.plots import plot_loss_curve
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives import add_bc_targets, chunk_bc_loss
@@ -104,9 +106,11 @@ def train(
     """Train ``policy`` on ``dataset`` (from ``hvla.data.open_training_dataset``) with chunk L1 BC.
 
     ``trainable`` names parameter groups to train (``policy.parameter_groups()``); None trains
-    everything. Resumes from ``output_dir/latest`` when it exists.
+    everything. Resumes from ``output_dir/latest`` when it exists. Warns when a dataset holds no
+    successful episode (see :func:`warn_without_successes`).
     """
     output_dir = Path(output_dir)
+    warn_without_successes(dataset)
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     if trainable is None:
@@ -172,6 +176,21 @@ def train(
     policy.save_pretrained(model_dir)
     plot_loss_curve(history, output_dir / "loss_curve.png")
     return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
+
+
+def warn_without_successes(dataset: Dataset) -> None:
+    """Warn for each dataset (of a ``ConcatDataset`` too) whose recorded episodes all failed.
+
+    Cloning only failures teaches failing; a DAgger round's labelled rollouts may legitimately
+    fail, so this warns rather than refuses. Datasets without ``meta.success`` are not checked.
+    """
+    for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
+        if META_SUCCESS in part.meta.features and not read_episode_metadata(part.root)["success"].any():
+            warnings.warn(
+                f"{part.root} holds no successful episode ({part.meta.total_episodes} episodes, all failed): "
+                "behaviour cloning on it imitates failures",
+                stacklevel=3,
+            )
 
 
 def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, history) -> tuple[int, torch.Tensor | None]:
