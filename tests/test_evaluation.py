@@ -1,6 +1,7 @@
 """The evaluation protocol on a tiny grid: records, resume, determinism, tables, plots, videos, executors."""
 
 import importlib.util
+import json
 import shutil
 import subprocess
 import sys
@@ -35,7 +36,7 @@ from hvla.evaluation import (
     wilson_interval,
     write_report,
 )
-from hvla.modules import ActionHeadConfig, CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
+from hvla.modules import ActionHeadConfig, CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig, weights_digest
 
 TASKS = (0, 1)
 #: Healthy, and an elbow at w = 0.5, where the health-aware expert succeeds in some episodes and fails in others.
@@ -302,9 +303,73 @@ def test_a_run_refuses_records_of_another_run(tiny_run, tmp_path):
     held_out = grid_episodes(CONDITIONS, TASKS, EPISODES, first_init_state=40)
     with pytest.raises(ValueError, match="first init state"):
         evaluate(tiny_run[1], held_out, out, make_executor("inline", 1, out), MAX_STEPS, progress=False)
+
+
+# -- records keyed by agent id: nothing stale, nothing mixed -------------------------------------
+def retrain(checkpoint: Path, seed: int) -> None:
+    """Save other weights of the same config into ``checkpoint`` (a retrained model at the same path)."""
+    policy = HealthConditionedVLA.from_pretrained(checkpoint)
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for parameter in policy.stage("action_head").parameters():
+            parameter.add_(0.1 * torch.randn_like(parameter))
+    policy.save_pretrained(checkpoint)
+
+
+def tiny_copy(tiny_run, tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of the tiny run and of its checkpoint (the same weights, so the same agent id)."""
+    out, checkpoint = tmp_path / "run", tmp_path / "tiny"
+    shutil.copytree(tiny_run[0], out)
+    shutil.copytree(tiny_run[1][1].checkpoint, checkpoint)
+    return out, checkpoint
+
+
+def test_another_episode_limit_plays_new_episodes(tiny_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out)
     episodes = grid_episodes(CONDITIONS, TASKS, EPISODES)
-    with pytest.raises(ValueError, match="max_episode_steps"):
-        evaluate(tiny_run[1], episodes, out, make_executor("inline", 1, out), MAX_STEPS + 1, progress=False)
+    stats = evaluate([tiny_run[1][0]], episodes, out, make_executor("inline", 1, out), 30, progress=False)
+    assert (stats[0].episodes, stats[0].skipped) == (8, 0)
+    expert = read_records(out / RECORDS_FILE).query("model == 'expert-aware'")
+    assert expert.groupby("agent_id").size().tolist() == [8, 8] and expert["steps"].iloc[8:].max() <= 30
+
+
+def test_a_checkpoint_retrained_in_place_plays_new_episodes(tiny_run, tmp_path):
+    out, checkpoint = tiny_copy(tiny_run, tmp_path)
+    assert [s.episodes for s in run(out, [CheckpointAgent(checkpoint, "tiny")])] == [0]  # a copy: the same weights
+    retrain(checkpoint, seed=1)
+    agent = CheckpointAgent(checkpoint, "tiny")
+    assert [(s.episodes, s.skipped) for s in run(out, [agent])] == [(8, 0)]
+    tiny = read_records(out / RECORDS_FILE).query("model == 'tiny'")
+    old_id, new_id = tiny["agent_id"].unique()
+    manifest = json.loads((out / "run.json").read_text())["agents"]
+    assert manifest[new_id]["weights"] == agent.weights == weights_digest(checkpoint) != manifest[old_id]["weights"]
+
+
+def test_two_weights_under_one_name_never_mix_in_one_row(tiny_run, tmp_path):
+    out, checkpoint = tiny_copy(tiny_run, tmp_path)
+    path = out / RECORDS_FILE
+    header, *rows = path.read_text().splitlines(keepends=True)
+    tiny_rows = [row for row in rows if row.startswith("tiny,")]
+    path.write_text(header + "".join(row for row in rows if row not in tiny_rows[-3:]))  # interrupted: 3 missing
+    retrain(checkpoint, seed=2)
+    assert [s.episodes for s in run(out, [CheckpointAgent(checkpoint, "tiny")])] == [8]  # all 8, not the 3
+    records = read_records(path)
+    with pytest.raises(ValueError, match="several agents under one name"):
+        comparison_table(records, ["expert-aware", "tiny"], [0.5], [3])
+    with pytest.warns(UserWarning, match="leaving out the records of earlier agents"):
+        write_report(records, out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])
+    new_id = records["agent_id"].iloc[-1]
+    cells = pd.read_csv(out / "cells.csv").query("model == 'tiny'")
+    assert set(cells["agent_id"]) == {new_id} and cells[cells["task"].isna()]["episodes"].tolist() == [4, 4]
+    assert f"tiny = {new_id}" in (out / "tables" / "comparison.md").read_text()
+
+
+def test_a_checkpoint_resaved_after_it_was_chosen_fails_to_load(tmp_path):
+    agent = CheckpointAgent(tiny_checkpoint(tmp_path / "tiny"), "tiny")
+    retrain(agent.checkpoint, seed=3)
+    with pytest.raises(ValueError, match=rf"holds other weights .* than {agent.weights}"):
+        agent.build(None)
 
 
 def test_same_seed_same_outcomes_on_worker_processes(tiny_run, tmp_path):

@@ -10,16 +10,16 @@ frame for the videos and the exact step count.)
 """
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import CAMERAS
-from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig
+from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig, weights_digest
 from hvla.modules.policy import CONFIG_FILE
 
 
@@ -34,7 +34,11 @@ class Agent(Protocol):
     render_every: int
 
     def describe(self) -> str:
-        """What the agent is (kept in the run manifest: a name must keep meaning one agent)."""
+        """What the agent is, for people (kept in the run manifest beside its agent id)."""
+
+    def identity(self) -> dict[str, Any]:
+        """Everything about the agent that changes outcomes (JSON values): with the run's settings,
+        it makes the agent id that keys its records."""
 
     def build(self, env: EnvBase) -> TensorDictModuleBase:
         """The per-step policy acting in ``env`` (an env with InitTracker), built in the worker."""
@@ -57,6 +61,9 @@ class ExpertAgent:
     def describe(self) -> str:
         return f"scripted expert (health_aware={self.health_aware})"
 
+    def identity(self) -> dict[str, Any]:
+        return {"agent": "expert", "config": asdict(ExpertConfig(health_aware=self.health_aware))}
+
     def build(self, env: EnvBase) -> TensorDictModuleBase:
         return ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
 
@@ -66,6 +73,8 @@ class CheckpointAgent:
     """A ``HealthConditionedVLA.save_pretrained`` directory; its config is read (and checked) at once.
 
     ``execute_steps`` actions of each chunk run before the next query (default: the whole chunk).
+    ``weights`` is the digest of the weights found then; a worker loads exactly those, and fails
+    if the directory was re-saved meanwhile.
     """
 
     checkpoint: Path
@@ -74,6 +83,8 @@ class CheckpointAgent:
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
     render_every: int = field(init=False, compare=False)
+    weights: str = field(init=False)
+    config: HealthVLAConfig = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         checkpoint = Path(self.checkpoint).resolve()
@@ -86,6 +97,8 @@ class CheckpointAgent:
             raise ValueError(f"checkpoint {self.checkpoint}: unreadable {CONFIG_FILE}: {err!r}") from err
         object.__setattr__(self, "checkpoint", checkpoint)
         object.__setattr__(self, "name", self.name or checkpoint.name)
+        object.__setattr__(self, "weights", weights_digest(checkpoint))
+        object.__setattr__(self, "config", config)
         object.__setattr__(self, "image_size", config.backbone.image_size)
         if self.execute_steps is not None and not 1 <= self.execute_steps <= config.head.chunk_size:
             raise ValueError(f"checkpoint {self.checkpoint}: execute_steps must lie in 1..{config.head.chunk_size}, got {self.execute_steps}")
@@ -93,10 +106,14 @@ class CheckpointAgent:
 
     def describe(self) -> str:
         replanning = f", re-planning every {self.execute_steps} steps" if self.execute_steps else ""
-        return f"checkpoint {self.checkpoint}{replanning}"
+        return f"checkpoint {self.checkpoint} (weights {self.weights}){replanning}"
+
+    def identity(self) -> dict[str, Any]:
+        return {"agent": "checkpoint", "weights": self.weights, "config": self.config.to_dict(), "execute_steps": self.render_every}
 
     def build(self, env: EnvBase) -> TensorDictModuleBase:
-        return ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval(), execute_steps=self.execute_steps)
+        policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights)
+        return ChunkedPolicy(policy, execute_steps=self.execute_steps)
 
 
 def parse_checkpoint(argument: str, execute_steps: int | None = None) -> CheckpointAgent:

@@ -9,6 +9,7 @@ Wilson intervals and the heatmaps.
 
 import time
 from collections.abc import Collection, Sequence
+import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,7 +21,15 @@ from hvla.evaluation.agents import Agent
 from hvla.evaluation.executors import Executor, make_executor, run_jobs
 from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
 from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
-from hvla.evaluation.records import RECORDS_FILE, RecordsFile, check_manifest, exclusive_run, read_records
+from hvla.evaluation.records import (
+    RECORDS_FILE,
+    RecordsFile,
+    agent_id,
+    exclusive_run,
+    latest_agents,
+    read_records,
+    record_agents,
+)
 from hvla.evaluation.runner import EvalJob, run_job
 from hvla.evaluation.stats import cell_summary, paired_differences
 from hvla.evaluation.tables import (
@@ -88,14 +97,15 @@ def make_jobs(
 
 
 def unrecorded_episodes(
-    records: RecordsFile, models: Sequence[str], episodes: Sequence[EvalEpisode]
+    records: RecordsFile, agents: dict[str, str], episodes: Sequence[EvalEpisode]
 ) -> dict[str, list[EvalEpisode]]:
-    """Each model's episodes not yet in ``records``; raises ValueError on one recorded from another start."""
+    """Each model's episodes not yet in ``records`` under its agent id (``agents``: name -> id);
+    raises ValueError on one recorded from another start."""
     recorded = records.done_keys()
-    missing = {model: [] for model in models}
-    for model in models:
+    missing = {model: [] for model in agents}
+    for model, agent in agents.items():
         for episode in episodes:
-            start = recorded.get((model, *episode.key))
+            start = recorded.get((model, agent, *episode.key))
             if start is None:
                 missing[model].append(episode)
             elif start != (episode.seed, episode.init_state_id):
@@ -105,6 +115,12 @@ def unrecorded_episodes(
                     "use another output directory"
                 )
     return missing
+
+
+def agent_ids(agents: Sequence[Agent], max_episode_steps: int, backend: EnvBackend) -> dict[str, str]:
+    """Each agent's id (name -> id) under these run settings (see :func:`~hvla.evaluation.records.agent_id`)."""
+    settings = {"max_episode_steps": max_episode_steps, "backend": asdict(backend)}
+    return {agent.name: agent_id({**agent.identity(), **settings}) for agent in agents}
 
 
 def evaluate(
@@ -121,18 +137,20 @@ def evaluate(
     """Play every (agent, episode) not yet recorded under ``out`` on ``executor``'s workers, in the simulator
     ``backend``; one :class:`RunStats` per agent.
 
-    Runs into the same ``out`` take turns (the second plays what the first left missing).
-    Raises ValueError if ``out`` holds records of another run (another episode limit or simulator,
-    an agent name that meant something else, or the same episode with another seed or init state).
+    Records are keyed by agent id: a retrained checkpoint, another episode limit or simulator
+    plays its episodes afresh. Runs into the same ``out`` take turns (the second plays what the
+    first left missing). Raises ValueError if ``out`` holds the same episode with another seed or
+    init state.
     """
     names = [agent.name for agent in agents]
     if len(set(names)) != len(names):
         raise ValueError(f"agent names must be unique, got {names}")
+    ids = agent_ids(agents, max_episode_steps, backend)
     with exclusive_run(out):
         records = RecordsFile(out / RECORDS_FILE)
-        missing = unrecorded_episodes(records, names, episodes)
+        missing = unrecorded_episodes(records, ids, episodes)
         settings = {"max_episode_steps": max_episode_steps, "backend": asdict(backend)}
-        check_manifest(out, settings, {a.name: a.describe() for a in agents})
+        record_agents(out, {ids[a.name]: {"model": a.name, "description": a.describe(), **a.identity(), **settings} for a in agents})
         stats = []
         for agent in agents:
             todo = missing[agent.name]
@@ -142,6 +160,7 @@ def evaluate(
             cpu = 0.0
             start = time.perf_counter()
             for _, results in run_jobs(executor, run_job, jobs):
+                results = [dataclasses.replace(r, agent_id=ids[agent.name]) for r in results]
                 records.append(results)
                 played += len(results)
                 successes += sum(r.success for r in results)
@@ -156,8 +175,10 @@ def evaluate(
         return stats
 
 
-def _write_table(table: Table, directory: Path, stem: str) -> list[Path]:
+def _write_table(table: Table, directory: Path, stem: str, agents: str) -> list[Path]:
+    """``table`` as markdown and LaTeX, its caption naming the agent id behind each model."""
     directory.mkdir(parents=True, exist_ok=True)
+    table = dataclasses.replace(table, caption=f"{table.caption} (agents: {agents})")
     markdown, latex = directory / f"{stem}.md", directory / f"{stem}.tex"
     markdown.write_text(to_markdown(table))
     latex.write_text(to_latex(table))
@@ -171,17 +192,24 @@ def write_report(
     levels: Sequence[float],
     joints: Sequence[int],
 ) -> list[Path]:
-    """Tables (``models[0]`` is the baseline), ``cells.csv`` and heatmaps under ``out``; returns the files written."""
+    """Tables (``models[0]`` is the baseline), ``cells.csv`` and heatmaps under ``out``; returns the files written.
+
+    Each model is its latest agent (see :func:`~hvla.evaluation.records.latest_agents`); captions
+    and ``cells.csv`` name its agent id (``run.json`` says what it is).
+    """
     records = records[records["model"].isin(models)]
     if records.empty:
         raise ValueError(f"no records of {list(models)} to report on")
+    records = latest_agents(records)
+    ids = records.groupby("model")["agent_id"].first()
+    agents = ", ".join(f"{model} = {ids[model]}" for model in models if model in ids)
     tables, plots = out / "tables", out / "plots"
     written = []
     for model in models:
-        written += _write_table(per_joint_table(records, model, levels, joints), tables, f"per_joint_{model}")
-    written += _write_table(per_task_table(records, models, levels, joints), tables, "per_task")
+        written += _write_table(per_joint_table(records, model, levels, joints), tables, f"per_joint_{model}", agents)
+    written += _write_table(per_task_table(records, models, levels, joints), tables, "per_task", agents)
     if len(models) > 1:
-        written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison")
+        written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison", agents)
         for model in models[1:]:
             path = tables / f"paired_{model}_vs_{models[0]}.csv"
             paired_differences(records, model, models[0], by_joint=True).to_csv(path, index=False)
@@ -190,10 +218,13 @@ def write_report(
     paper = {Condition().name} | {Condition.single(j, w).name for j in joints for w in levels}
     others = [c for c in conditions if c not in paper]
     if others:
-        written += _write_table(conditions_table(records, models, others), tables, "conditions")
+        written += _write_table(conditions_table(records, models, others), tables, "conditions", agents)
 
     summary = pd.concat(
-        [cell_summary(records, ["model", "task", "condition"]), cell_summary(records, ["model", "condition"])]
+        [
+            cell_summary(records, ["model", "agent_id", "task", "condition"]),
+            cell_summary(records, ["model", "agent_id", "condition"]),
+        ]
     ).astype({"task": "Int64"})  # empty task: pooled over tasks
     summary.to_csv(out / "cells.csv", index=False)
     written.append(out / "cells.csv")
@@ -230,7 +261,8 @@ def evaluate_grid(
     max_episode_steps: int = MAX_EPISODE_STEPS,
     backend: EnvBackend = EnvBackend(),
 ) -> pd.DataFrame:
-    """Play (or resume) ``agents`` on ``conditions`` x ``tasks`` in worker processes; all records under ``out``."""
+    """Play (or resume) ``agents`` on ``conditions`` x ``tasks`` in worker processes; the records of
+    these agents (their current agent ids) under ``out``."""
     episodes = grid_episodes(conditions, tasks, episodes_per_cell, seed, first_init_state)
     executor = make_executor("process", workers, out / "submitit")
     finished = False
@@ -239,4 +271,5 @@ def evaluate_grid(
         finished = True
     finally:
         executor.close(cancel=not finished)
-    return read_records(Path(out) / RECORDS_FILE)
+    records = read_records(Path(out) / RECORDS_FILE)
+    return records[records["agent_id"].isin(agent_ids(agents, max_episode_steps, backend).values())]

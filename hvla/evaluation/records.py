@@ -3,20 +3,26 @@
 ``episodes.csv`` gets whole rows only: each finished job's rows go out in one write, flushed
 and fsynced, after the header. A run killed mid-write can leave at most a trailing line without
 its newline; readers ignore it and the next writer cuts it off before appending, so the file
-always parses and a re-run replays exactly the missing episodes. ``run.json`` keeps the
-settings that change outcomes (the episode limit) and what each model name means, and every
-record keeps its seed, so a resumed or extended run cannot silently mix incompatible episodes.
+always parses and a re-run replays exactly the missing episodes.
+
+Every record carries its agent id: a digest of everything that changes its outcome (a
+checkpoint's weights and config, its re-planning, an expert's config, the episode limit and the
+simulator with its options). A retrained checkpoint under an old name gets another id, so its
+episodes are played afresh and never mixed with the old ones; ``run.json`` says what each id
+is. Every record keeps its seed too, so a resumed run cannot mix two protocols.
 """
 
 import csv
 import fcntl
+import hashlib
 import io
 import json
 import os
 import sys
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import astuple, dataclass, fields
+from dataclasses import astuple, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +33,7 @@ from hvla.evaluation.grid import EvalEpisode
 RECORDS_FILE = "episodes.csv"
 MANIFEST_FILE = "run.json"
 LOCK_FILE = ".lock"
+AGENT_ID_LENGTH = 12
 
 
 @dataclass(frozen=True)
@@ -34,6 +41,8 @@ class EpisodeRecord:
     """One played episode (a row of ``episodes.csv``; columns in field order)."""
 
     model: str
+    #: What played it (see :func:`agent_id`); the runner leaves it empty and ``evaluate`` sets it.
+    agent_id: str = field(default="", kw_only=True)
     task: int
     condition: str
     #: The degraded joint of a single-joint condition (empty when healthy or several).
@@ -80,8 +89,8 @@ class EpisodeRecord:
 
 COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeRecord))
 #: Columns that identify an episode: a re-run skips records with the same key.
-KEY_COLUMNS: tuple[str, ...] = ("model", "task", "condition", "episode")
-_DTYPES = {"model": str, "condition": str, "health": str, "joint": "Int64", "onset_step": "Int64", "success": bool}
+KEY_COLUMNS: tuple[str, ...] = ("model", "agent_id", "task", "condition", "episode")
+_DTYPES = {"model": str, "agent_id": str, "condition": str, "health": str, "joint": "Int64", "onset_step": "Int64", "success": bool}
 
 
 def _complete_lines(path: Path) -> tuple[str, int]:
@@ -99,7 +108,10 @@ def read_records(path: str | os.PathLike) -> pd.DataFrame:
         return pd.DataFrame({column: pd.Series(dtype=_DTYPES.get(column, "float")) for column in COLUMNS})
     header = next(csv.reader(io.StringIO(text)))
     if tuple(header) != COLUMNS:
-        raise ValueError(f"{path}: columns {header} are not the records columns {list(COLUMNS)}")
+        raise ValueError(
+            f"{path}: columns {header} are not the records columns {list(COLUMNS)} (records made before they "
+            "were keyed by agent id, or another file): use another output directory"
+        )
     empty_is_missing = {"joint": [""], "onset_step": [""]}
     return pd.read_csv(io.StringIO(text), dtype=_DTYPES, keep_default_na=False, na_values=empty_is_missing)
 
@@ -119,8 +131,8 @@ class RecordsFile:
         else:
             self._write(",".join(COLUMNS) + "\n")
 
-    def done_keys(self) -> dict[tuple[str, int, str, int], tuple[int, int]]:
-        """The (seed, init state) of every recorded episode, by (model, task, condition, episode)."""
+    def done_keys(self) -> dict[tuple[str, str, int, str, int], tuple[int, int]]:
+        """The (seed, init state) of every recorded episode, by (model, agent id, task, condition, episode)."""
         frame = read_records(self.path)
         keys = frame[list(KEY_COLUMNS)].itertuples(index=False, name=None)
         starts = zip(frame["seed"].astype(int), frame["init_state"].astype(int), strict=True)
@@ -139,30 +151,32 @@ class RecordsFile:
             os.fsync(handle.fileno())
 
 
-def check_manifest(directory: Path, settings: dict[str, Any], models: dict[str, str]) -> None:
-    """Create ``run.json``, or check that this run's settings and model names agree with it; add new models.
+def agent_id(identity: dict[str, Any]) -> str:
+    """A short digest of ``identity`` (JSON values): equal exactly when the identities are."""
+    canonical = json.dumps(identity, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()[:AGENT_ID_LENGTH]
 
-    Raises ValueError naming each disagreement (another episode limit, a name that meant
-    another agent): such episodes belong in another output directory.
-    """
+
+def record_agents(directory: Path, agents: dict[str, dict[str, Any]]) -> None:
+    """Add ``agents`` (agent id -> what it is) to ``run.json``, the legend of the records' agent ids."""
     path = directory / MANIFEST_FILE
-    manifest = json.loads(path.read_text()) if path.is_file() else {"settings": settings, "models": {}}
-    problems = [
-        f"{key}: recorded {manifest['settings'].get(key)!r}, this run {value!r}"
-        for key, value in settings.items()
-        if manifest["settings"].get(key) != value
-    ]
-    problems += [
-        f"model {name!r}: recorded as {manifest['models'][name]}, this run {description}"
-        for name, description in models.items()
-        if manifest["models"].get(name, description) != description
-    ]
-    if problems:
-        raise ValueError(f"{path} does not match this run (use another output directory): " + "; ".join(problems))
-    manifest["models"].update(models)
+    manifest = json.loads(path.read_text()) if path.is_file() else {}
+    manifest.setdefault("agents", {}).update(agents)
     temp = path.with_name(f".{path.name}.tmp")
     temp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(temp, path)
+
+
+def latest_agents(records: pd.DataFrame) -> pd.DataFrame:
+    """The records of each model name's latest agent (the one recorded last), so that no table mixes
+    two agents under one name; warns naming what it leaves out."""
+    latest = records.groupby("model", sort=False)["agent_id"].last()
+    kept = records["agent_id"] == records["model"].map(latest)
+    if not kept.all():
+        dropped = records.loc[~kept].groupby("model")["agent_id"].unique()
+        details = "; ".join(f"{model}: {', '.join(ids)} (now {latest[model]})" for model, ids in dropped.items())
+        warnings.warn(f"leaving out the records of earlier agents under the same name: {details}", stacklevel=2)
+    return records[kept]
 
 
 @contextmanager

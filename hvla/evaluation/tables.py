@@ -175,9 +175,18 @@ def _model_rows(stub: list[str], models: Sequence[str], grid: list[list[Cell | N
 
 
 def _check_models(records: pd.DataFrame, models: Sequence[str]) -> None:
+    """Every model has records, of one agent only (two agents under one name never share a row)."""
     missing = sorted(set(models) - set(records["model"]))
     if missing:
         raise ValueError(f"no records of model(s) {missing}; the records hold {sorted(set(records['model']))}")
+    if "agent_id" in records:
+        agents = records[records["model"].isin(models)].groupby("model")["agent_id"].unique()
+        mixed = {model: list(ids) for model, ids in agents.items() if len(ids) > 1}
+        if mixed:
+            raise ValueError(
+                f"records of several agents under one name {mixed}: keep one per name "
+                "(hvla.evaluation.records.latest_agents keeps each name's latest)"
+            )
 
 
 def per_joint_table(
