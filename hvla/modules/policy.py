@@ -31,7 +31,6 @@ dataset batch overwrites that batch's ("vla_action", "chunk"): read the target f
 import hashlib
 import json
 import os
-import re
 import uuid
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -70,7 +69,6 @@ CONFIG_FILE = "config.json"
 FORMAT_VERSION = 1
 #: Hex digits of the weights' SHA-256 in their file name, ``model-<digest>.safetensors``.
 DIGEST_LENGTH = 12
-_WEIGHTS_FILE = re.compile(rf"model-([0-9a-f]{{{DIGEST_LENGTH}}})\.safetensors")
 _LOAD_ATTEMPTS = 5
 
 
@@ -192,7 +190,8 @@ class HealthConditionedVLA(TensorDictSequential):
 
         Atomic, and safe beside concurrent readers: the weights go to a temp sibling, are flushed
         to disk and renamed to ``model-<digest>.safetensors`` (the first 12 hex digits of their
-        SHA-256), then ``config.json``, which names that file, replaces the old one the same way.
+        SHA-256), then ``config.json``, which names that file and records its SHA-256, replaces
+        the old one the same way.
         A reader sees the old checkpoint or the new one whole; an interrupted save leaves the
         previous one loadable. Weight files no longer named are removed last. Files get the
         usual mode (0666 less the umask). The same weights always give the same files.
@@ -201,9 +200,15 @@ class HealthConditionedVLA(TensorDictSequential):
         directory.mkdir(parents=True, exist_ok=True)
         tensors = {name: value.detach().cpu().contiguous() for name, value in self.state_dict().items()}
         data = save(tensors)
-        weights_file = f"model-{hashlib.sha256(data).hexdigest()[:DIGEST_LENGTH]}.safetensors"
+        digest = hashlib.sha256(data).hexdigest()
+        weights_file = f"model-{digest[:DIGEST_LENGTH]}.safetensors"
         _write_atomically(directory / weights_file, data)
-        manifest = {"format_version": FORMAT_VERSION, "weights_file": weights_file, "config": self.config.to_dict()}
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "weights_file": weights_file,
+            "weights_sha256": digest,
+            "config": self.config.to_dict(),
+        }
         _write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
         for stale in directory.glob("model-*.safetensors"):
             if stale.name != weights_file:
@@ -213,12 +218,13 @@ class HealthConditionedVLA(TensorDictSequential):
     def from_pretrained(cls, directory: str | os.PathLike, weights_digest: str | None = None) -> "HealthConditionedVLA":
         """Load a ``save_pretrained`` checkpoint, in eval mode.
 
-        The weights' SHA-256 is checked against their file name (a corrupt file raises ValueError
-        naming it); ``weights_digest`` (see :func:`weights_digest`) also demands those exact
-        weights. A save running meanwhile is waited for. Mismatches raise ValueError naming them.
+        The weights' SHA-256 is checked against the one ``config.json`` records (a corrupt file
+        raises ValueError naming it); ``weights_digest`` (see :func:`weights_digest`) also demands
+        those exact weights. A save running meanwhile is waited for. Mismatches raise ValueError
+        naming them.
         """
-        manifest, tensors = read_checkpoint(directory)
-        if weights_digest is not None and _digest_of(manifest, Path(directory)) != weights_digest:
+        manifest, tensors, digest = read_checkpoint(directory)
+        if weights_digest is not None and digest != weights_digest:
             raise ValueError(
                 f"{directory} now holds other weights ({manifest['weights_file']}) than {weights_digest}: "
                 "it was re-saved since it was chosen"
@@ -278,34 +284,41 @@ def _preview(items: list[str], limit: int = 5) -> str:
 
 
 def weights_digest(directory: str | os.PathLike) -> str:
-    """The digest that names a ``save_pretrained`` directory's weights (read from its ``config.json``)."""
-    return _digest_of(_read_manifest(Path(directory)), Path(directory))
+    """The first 12 hex digits of the SHA-256 of a ``save_pretrained`` directory's weights (recorded
+    in its ``config.json``; hashed from the file for checkpoints saved before it was recorded)."""
+    directory = Path(directory)
+    manifest = _read_manifest(directory)
+    if "weights_sha256" in manifest:
+        return str(manifest["weights_sha256"])[:DIGEST_LENGTH]
+    return hashlib.sha256(_weights_path(manifest, directory).read_bytes()).hexdigest()[:DIGEST_LENGTH]
 
 
-def read_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """The manifest (``config.json``) and the verified weights of a ``save_pretrained`` directory.
+def read_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
+    """The manifest (``config.json``), the verified weights and their digest (as :func:`weights_digest`)
+    of a ``save_pretrained`` directory.
 
     The weights are read once, hashed and parsed from the same bytes, so what loads is what was
-    checked. When the named file vanishes because a concurrent save replaced it, the new
-    manifest is read and loaded instead (a few tries).
+    checked (checkpoints saved before ``config.json`` recorded the SHA-256 load unchecked). When
+    the named file vanishes because a concurrent save replaced it, the new manifest is read and
+    loaded instead (a few tries).
     """
     directory = Path(directory)
     for _ in range(_LOAD_ATTEMPTS):
         manifest = _read_manifest(directory)
-        weights_path = directory / manifest["weights_file"]
+        weights_path = _weights_path(manifest, directory)
         try:
             data = weights_path.read_bytes()
         except FileNotFoundError:
             if _read_manifest(directory)["weights_file"] != manifest["weights_file"]:
                 continue  # a save published other weights meanwhile
             raise FileNotFoundError(f"{directory / CONFIG_FILE} names weights {weights_path.name}, which do not exist") from None
-        digest = hashlib.sha256(data).hexdigest()[:DIGEST_LENGTH]
-        if digest != _digest_of(manifest, directory):
+        digest = hashlib.sha256(data).hexdigest()
+        if manifest.get("weights_sha256", digest) != digest:
             raise ValueError(
-                f"{weights_path} is corrupt: its SHA-256 begins {digest}, not the digest in its name; "
-                "save or copy the checkpoint again"
+                f"{weights_path} is corrupt: its SHA-256 is {digest}, {CONFIG_FILE} records "
+                f"{manifest['weights_sha256']}; save or copy the checkpoint again"
             )
-        return manifest, load(data)
+        return manifest, load(data), digest[:DIGEST_LENGTH]
     raise RuntimeError(f"{directory} was re-saved {_LOAD_ATTEMPTS} times while loading it; load it once the saves stop")
 
 
@@ -324,13 +337,11 @@ def _read_manifest(directory: Path) -> dict[str, Any]:
     return manifest
 
 
-def _digest_of(manifest: dict[str, Any], directory: Path) -> str:
-    match = _WEIGHTS_FILE.fullmatch(str(manifest.get("weights_file")))
-    if match is None:
-        raise ValueError(
-            f"{directory / CONFIG_FILE}: weights_file {manifest.get('weights_file')!r} is not model-<digest>.safetensors"
-        )
-    return match.group(1)
+def _weights_path(manifest: dict[str, Any], directory: Path) -> Path:
+    name = manifest.get("weights_file")
+    if not isinstance(name, str) or Path(name).name != name or not name.endswith(".safetensors"):
+        raise ValueError(f"{directory / CONFIG_FILE}: weights_file {name!r} is not a .safetensors file name in {directory}")
+    return directory / name
 
 
 def _write_atomically(path: Path, data: bytes) -> None:

@@ -173,7 +173,7 @@ def _read_verified(
     try:
         checksums = json.loads((checkpoint / CHECKSUMS).read_text())
     except FileNotFoundError:
-        checksums = {}  # written before checkpoints recorded checksums: the weights' own digest still holds
+        checksums = {}  # written before checkpoints recorded checksums: only the weights' recorded SHA-256 is checked
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CorruptCheckpointError(f"{checkpoint / CHECKSUMS} is unreadable ({err})") from err
     for filename, digest in checksums.items():
