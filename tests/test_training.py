@@ -32,6 +32,7 @@ from hvla.modules import (
 from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
 from hvla.agents.episodes import ExpertEpisodes
 from hvla.trainers import TRAINER_STATE, StepBatchSampler, TrainConfig, train
+from hvla.trainers.checkpointing import CHECKSUMS
 
 IMAGE = 32
 TINY = HealthVLAConfig(
@@ -196,6 +197,7 @@ def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default(dat
         state = torch.load(state_path, weights_only=False)
         del state["config"]["clip_action_targets"]  # written before the setting existed
         torch.save(state, state_path)
+        (state_path.parent / CHECKSUMS).unlink()  # and before checkpoints recorded checksums
     with pytest.raises(ValueError, match="clip_action_targets"):
         train(_base(dataset_root), dataset, TrainConfig(steps=8, clip_action_targets=False, **CONFIG), tmp_path)
     assert train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path).steps == 8
