@@ -32,6 +32,7 @@ from hvla.modules import (
 from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
 from hvla.agents.episodes import ExpertEpisodes
 from hvla.trainers import TRAINER_STATE, StepBatchSampler, TrainConfig, train
+from hvla.trainers.checkpointing import CHECKSUMS
 
 IMAGE = 32
 TINY = HealthVLAConfig(
@@ -132,6 +133,16 @@ def test_training_reads_datasets_aggregated_with_concat_dataset(dataset_root, tm
     assert result.steps == 4 and math.isfinite(result.final_loss)
 
 
+@pytest.mark.parametrize("residual", [False, True])
+def test_from_base_is_in_eval_mode_with_only_the_new_parts_trainable(dataset_root, tmp_path, residual):
+    _base(dataset_root).save_pretrained(tmp_path / "base")
+    policy = HealthConditionedVLA.from_base(tmp_path / "base", health_residual=residual)
+    assert not any(module.training for module in policy.modules())
+    new_parts = ("health_projector", "health_residual") if residual else ("health_projector",)
+    trainable = {name for name, p in policy.named_parameters() if p.requires_grad}
+    assert trainable == {name for name, _ in policy.named_parameters() if name.split(".")[1] in new_parts}
+
+
 def test_finetuning_changes_only_the_projector_and_queries(dataset_root, tmp_path):
     base_dir = tmp_path / "base"
     _base(dataset_root).save_pretrained(base_dir)
@@ -151,7 +162,8 @@ def test_a_residual_from_a_base_starts_as_the_base_and_trains_alone(dataset_root
     policy = HealthConditionedVLA.from_base(base_dir, health_residual=True).eval()
     batch = batch_to_tensordict(next(iter(make_dataloader(open_training_dataset(dataset_root), batch_size=4, shuffle=False))))
     batch[HEALTH_KEY][:, 5] = 0.5
-    assert torch.equal(policy(batch.clone())[NORMALIZED_CHUNK_KEY], base(batch.clone())[NORMALIZED_CHUNK_KEY])
+    with torch.no_grad():  # one attention kernel for both (a frozen model with grad enabled takes PyTorch's fused one)
+        assert torch.equal(policy(batch.clone())[NORMALIZED_CHUNK_KEY], base(batch.clone())[NORMALIZED_CHUNK_KEY])
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     config = TrainConfig(steps=6, clip_action_targets=False, **CONFIG)
     train(policy, open_training_dataset(dataset_root), config, tmp_path / "run", trainable=["health_residual"])
@@ -185,6 +197,7 @@ def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default(dat
         state = torch.load(state_path, weights_only=False)
         del state["config"]["clip_action_targets"]  # written before the setting existed
         torch.save(state, state_path)
+        (state_path.parent / CHECKSUMS).unlink()  # and before checkpoints recorded checksums
     with pytest.raises(ValueError, match="clip_action_targets"):
         train(_base(dataset_root), dataset, TrainConfig(steps=8, clip_action_targets=False, **CONFIG), tmp_path)
     assert train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path).steps == 8
