@@ -9,6 +9,7 @@ a full Qwen2.5-0.5B backbone needs its weights on disk and is not timed here.
 """
 
 import argparse
+from functools import partial
 import statistics
 import time
 from collections.abc import Callable
@@ -58,7 +59,7 @@ def main() -> None:
     policy = HealthConditionedVLA(config).eval()
     for batch in (1, 32):
         data = policy_input(config, batch)
-        ms = median_ms(lambda: policy(data), 5, args.repeats)
+        ms = median_ms(partial(policy, data), 5, args.repeats)
         rows.append(("default model (full pipeline)", batch, args.repeats, ms))
 
     paper = ActionHeadConfig.paper()
@@ -67,7 +68,7 @@ def main() -> None:
         task = torch.randn(batch, paper.num_blocks, PAPER_TASK_TOKENS, paper.width)
         queries = torch.randn(batch, paper.num_blocks, config.backbone.num_action_queries, paper.width)
         proprio = torch.randn(batch, paper.width)
-        ms = median_ms(lambda: head(task, queries, proprio), 1, repeats)
+        ms = median_ms(partial(head, task, queries, proprio), 1, repeats)
         rows.append(("paper-size Pro head (synthetic features)", batch, repeats, ms))
         del task, queries
 
