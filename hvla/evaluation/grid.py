@@ -1,6 +1,6 @@
 """The evaluation grid: health conditions, suites of them, and the episodes of each cell.
 
-A *cell* is (task, condition); its episode k starts from init state k (mod 50) with a seed
+A *cell* is (task, condition); its episode k starts from init state first + k (mod 50) with a seed
 derived from (run seed, task, condition, k) alone, so any subset of the grid, run in any order
 by any worker, plays the same episodes. Condition names are short, stable and file-name safe
 (``healthy``, ``J1-w0.3``, ``J1-w0.5+J3-w0.5``, ``J3-w0.7-at60``): they key the records.
@@ -131,6 +131,13 @@ def onset_conditions(
     return [Condition.single(j, w, s) for s in onset_steps for j in joints for w in levels]
 
 
+def cell_init_states(episodes_per_cell: int, first_init_state: int = 0) -> list[int]:
+    """The init states of a cell's episodes: ``first_init_state + k`` (mod 50) for episode k."""
+    if not 0 <= first_init_state < INIT_STATES_PER_TASK:
+        raise ValueError(f"first_init_state must lie in 0..{INIT_STATES_PER_TASK - 1}, got {first_init_state}")
+    return [(first_init_state + k) % INIT_STATES_PER_TASK for k in range(episodes_per_cell)]
+
+
 def grid_episodes(
     conditions: Sequence[Condition],
     tasks: Iterable[int] = range(NUM_TASKS),
@@ -140,8 +147,8 @@ def grid_episodes(
 ) -> list[EvalEpisode]:
     """Every task x condition x episode, task-major; duplicate conditions are played once.
 
-    Episode k starts from init state ``first_init_state + k`` (mod 50): recipes that train on the
-    first init states evaluate on later, held-out ones.
+    Episode k starts from init state ``first_init_state + k`` (mod 50, :func:`cell_init_states`):
+    recipes evaluate on ``hvla.envs.tasks.EVAL_INIT_STATES``, never on the starts they train on.
     """
     tasks = list(tasks)
     bad = [t for t in tasks if not 0 <= t < NUM_TASKS]
@@ -150,11 +157,10 @@ def grid_episodes(
     if episodes_per_cell < 1:
         raise ValueError(f"episodes_per_cell must be >= 1, got {episodes_per_cell}")
     unique = list(dict.fromkeys(conditions))
+    init_states = cell_init_states(episodes_per_cell, first_init_state)
     return [
-        EvalEpisode(
-            task, condition, k, (first_init_state + k) % INIT_STATES_PER_TASK, episode_seed(run_seed, task, condition.name, k)
-        )
+        EvalEpisode(task, condition, k, init_state, episode_seed(run_seed, task, condition.name, k))
         for task in tasks
         for condition in unique
-        for k in range(episodes_per_cell)
+        for k, init_state in enumerate(init_states)
     ]

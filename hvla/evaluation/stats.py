@@ -93,3 +93,22 @@ def paired_differences(
             "only_model": only_model, "only_baseline": only_baseline, "p_value": mcnemar_exact_p(only_model, only_baseline),
         })
     return pd.DataFrame(rows)
+
+
+def differences_beyond_noise(paired: pd.DataFrame, alpha: float = 0.05) -> str:
+    """The cells of :func:`paired_differences` where the model is better or worse than the baseline at
+    p < ``alpha``, and the pooled degraded grid, one line each."""
+
+    def describe(row) -> str:
+        return f"{row.condition} ({row.baseline_successes} -> {row.model_successes} of {row.pairs}, p={row.p_value:.2g})"
+
+    cells = paired[paired["condition"] != DEGRADED_POOL]
+    significant = cells[cells["p_value"] < alpha]
+    better = significant[significant["model_successes"] > significant["baseline_successes"]]
+    worse = significant[significant["model_successes"] < significant["baseline_successes"]]
+    pooled = paired[paired["condition"] == DEGRADED_POOL]
+    return "\n".join([
+        f"better at p < {alpha}: {', '.join(map(describe, better.itertuples())) or 'none'}",
+        f"worse at p < {alpha}: {', '.join(map(describe, worse.itertuples())) or 'none'}",
+        *(f"pooled: {describe(row)}" for row in pooled.itertuples()),
+    ])

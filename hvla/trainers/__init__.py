@@ -3,15 +3,22 @@ on-policy refinement (:mod:`~hvla.trainers.rl`), sharing one checkpoint module (
 
 from hvla.trainers.bc import StepBatchSampler, TrainConfig, TrainResult, train
 from hvla.trainers.checkpointing import TRAINER_STATE, latest_checkpoint, load_policy_weights, publish_checkpoint
+from hvla.trainers.dagger import DaggerConfig, MethodConfig, dagger, fine_tune
+from hvla.trainers.export import export_model
 from hvla.trainers.rl import RefineConfig, RefineResult, refine
 
 __all__ = [
     "TRAINER_STATE",
+    "DaggerConfig",
+    "MethodConfig",
     "RefineConfig",
     "RefineResult",
     "StepBatchSampler",
     "TrainConfig",
     "TrainResult",
+    "dagger",
+    "export_model",
+    "fine_tune",
     "latest_checkpoint",
     "load_policy_weights",
     "publish_checkpoint",

@@ -1,0 +1,92 @@
+"""The recipes' configurations: one draccus-parsed dataclass per recipe, nested over the library's own.
+
+Each recipe's config (``hvla.configs.<recipe>``) is its command line: ``--help`` prints every field's
+comment, ``--config_path recipes/configs/<recipe>/<preset>.yaml`` loads a preset, and nested flags
+override single fields (``--train.steps 1000``, lists as YAML: ``--eval.joints "[1, 3]"``). Every
+config checks itself in ``__post_init__`` with a message that names the flag, so a bad value stops
+the recipe before it records, trains or writes anything.
+"""
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TypeVar
+
+import draccus
+from draccus.utils import DecodingError, ParsingError
+
+from hvla.envs.tasks import INIT_STATES_PER_TASK, check_init_states
+from hvla.evaluation.grid import cell_init_states
+from hvla.health import NUM_JOINTS
+from hvla.keys import CHUNK_SIZE
+from hvla.trainers.bc import TrainConfig
+
+Config = TypeVar("Config")
+
+
+def parse_config(config_class: type[Config], args: Sequence[str] | None = None) -> Config:
+    """``config_class`` from ``args`` (default: ``sys.argv[1:]``); an invalid value exits with its message."""
+    try:
+        return draccus.parse(config_class, args=args)
+    except (DecodingError, ParsingError) as error:
+        while isinstance(error.__cause__, (DecodingError, ParsingError, ValueError)):
+            error = error.__cause__
+        sys.exit(f"error: {error}")
+
+
+def require(condition: bool, message: str) -> None:
+    """Raise ValueError with ``message`` (which names the flag and its allowed values) unless ``condition``."""
+    if not condition:
+        raise ValueError(message)
+
+
+def check_train_config(train: TrainConfig, flag: str = "--train") -> None:
+    """The optimisation settings a run can start with."""
+    for name in ("steps", "batch_size", "grad_accumulation", "log_every", "checkpoint_every"):
+        require(getattr(train, name) >= 1, f"{flag}.{name} must be >= 1, got {getattr(train, name)}")
+    require(train.lr > 0, f"{flag}.lr must be > 0, got {train.lr}")
+    require(train.warmup_steps >= 0, f"{flag}.warmup_steps must be >= 0, got {train.warmup_steps}")
+    require(train.decay_step is None or train.decay_step >= 0, f"{flag}.decay_step must be >= 0 or null, got {train.decay_step}")
+    require(0 < train.decay_factor <= 1, f"{flag}.decay_factor must lie in (0, 1], got {train.decay_factor}")
+    require(train.num_workers >= 0, f"{flag}.num_workers must be >= 0, got {train.num_workers}")
+    require(train.grad_clip is None or train.grad_clip > 0, f"{flag}.grad_clip must be > 0 or null, got {train.grad_clip}")
+
+
+@dataclass
+class EvalConfig:
+    """A recipe's closing evaluation: healthy plus every ``joints`` x the paper's weakness levels, every task,
+    on the evaluation split of the init states."""
+
+    # Degraded joints of the grid (0..6; empty: healthy only).
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS))
+    # Episodes per task and condition (0 skips the evaluation where a recipe allows it).
+    episodes_per_cell: int = 1
+    # Episode k of a cell starts from init state first_init_state + k (the evaluation split: 30..49).
+    first_init_state: int = 30
+    # Evaluation worker processes.
+    workers: int = 2
+    # Checkpoints run this many actions of each chunk before re-planning (null: the whole chunk, as the paper).
+    execute_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        self.joints = tuple(self.joints)
+        bad = [j for j in self.joints if j not in range(NUM_JOINTS)]
+        require(not bad, f"--eval.joints must lie in 0..{NUM_JOINTS - 1}, got {bad}")
+        require(self.episodes_per_cell >= 0, f"--eval.episodes_per_cell must be >= 0, got {self.episodes_per_cell}")
+        require(
+            0 <= self.first_init_state < INIT_STATES_PER_TASK,
+            f"--eval.first_init_state must lie in 0..{INIT_STATES_PER_TASK - 1}, got {self.first_init_state}",
+        )
+        require(self.workers >= 1, f"--eval.workers must be >= 1, got {self.workers}")
+        require(
+            self.execute_steps is None or 1 <= self.execute_steps <= CHUNK_SIZE,
+            f"--eval.execute_steps must lie in 1..{CHUNK_SIZE} or be null, got {self.execute_steps}",
+        )
+        check_init_states(
+            cell_init_states(self.episodes_per_cell, self.first_init_state), "eval",
+            "--eval.first_init_state with --eval.episodes_per_cell",
+        )
+
+    @property
+    def enabled(self) -> bool:
+        return self.episodes_per_cell > 0

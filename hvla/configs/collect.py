@@ -1,0 +1,83 @@
+"""The configuration of ``recipes/collect.py``: the plan, who plays it, where it is recorded, the simulator."""
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from hvla.configs import require
+from hvla.data.collection import EpisodeSpec, grid_plan, healthy_plan, paper_plan, random_plan, with_execution_noise
+from hvla.data.configuration import RecordingConfig
+from hvla.envs import EnvBackend
+from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
+from hvla.health import NUM_JOINTS
+
+
+@dataclass
+class CollectRecordingConfig(RecordingConfig):
+    """Where and how the episodes are recorded (a LeRobot v3 dataset, resumed when it exists)."""
+
+    # The dataset directory.
+    root: Path = Path("outputs/data/expert_paper")
+
+
+@dataclass
+class CollectConfig:
+    """Record episodes of the degraded arm into a local LeRobot v3 dataset, from the training init states."""
+
+    # paper: every joint x weakness level, 2 episodes each, plus 50 healthy; grid: task x joint x level x
+    # episodes_per_cell; random: random single- or multi-joint health; healthy: episodes_per_task per task.
+    plan: Literal["paper", "grid", "random", "healthy"] = "paper"
+    # grid plan: episodes per task x joint x level.
+    episodes_per_cell: int = 2
+    # healthy plan: episodes per task.
+    episodes_per_task: int = 5
+    # random plan: number of episodes.
+    episodes: int = 500
+    # random plan: up to this many degraded joints per episode.
+    max_joints: int = 1
+    # random plan: its seed.
+    seed: int = 0
+    # Record a checkpoint's rollouts instead of the expert's.
+    policy: Path | None = None
+    # The expert ignores health when planning.
+    health_blind: bool = False
+    # Expert only: DART noise std on the executed actions (action units); the recorded actions stay the expert's.
+    execution_noise: float = 0.0
+    recording: CollectRecordingConfig = field(default_factory=CollectRecordingConfig)
+    env: EnvBackend = field(default_factory=EnvBackend)
+    # Processes playing episodes.
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        require(self.plan in ("paper", "grid", "random", "healthy"), f"--plan must be paper, grid, random or healthy, got {self.plan!r}")
+        for name in ("episodes_per_cell", "episodes_per_task", "episodes", "workers"):
+            require(getattr(self, name) >= 1, f"--{name} must be >= 1, got {getattr(self, name)}")
+        require(1 <= self.max_joints <= NUM_JOINTS, f"--max_joints must lie in 1..{NUM_JOINTS}, got {self.max_joints}")
+        require(0.0 <= self.execution_noise <= 1.0, f"--execution_noise must lie in [0, 1], got {self.execution_noise}")
+        require(self.policy is None or not self.execution_noise,
+                "--execution_noise perturbs the scripted expert's execution; it does not apply to --policy")
+        require(self.policy is None or (self.policy / "config.json").is_file(), f"--policy {self.policy}: no checkpoint there")
+        height, width = self.recording.image_size
+        require(height == width, f"--recording.image_size must be square, got {list(self.recording.image_size)}")
+        flag = {"grid": "--episodes_per_cell", "healthy": "--episodes_per_task"}.get(self.plan, "--plan")
+        check_init_states([spec.init_state_id for spec in self.build_plan()], "train", flag)
+
+    def build_plan(self) -> list[EpisodeSpec]:
+        if self.plan == "paper":
+            plan = paper_plan()
+        elif self.plan == "grid":
+            plan = grid_plan(self.episodes_per_cell)
+        elif self.plan == "random":
+            plan = self._random_plan()
+        else:
+            plan = healthy_plan(self.episodes_per_task)
+        return with_execution_noise(plan, self.execution_noise)
+
+    def _random_plan(self) -> list[EpisodeSpec]:
+        """``random_plan``'s health, from init states drawn uniformly from the training split."""
+        starts = np.random.default_rng([self.seed, 1]).choice(TRAIN_INIT_STATES, size=self.episodes)
+        plan = random_plan(self.episodes, self.max_joints, seed=self.seed)
+        return [dataclasses.replace(spec, init_state_id=int(start)) for spec, start in zip(plan, starts, strict=True)]

@@ -1,0 +1,141 @@
+"""The configuration of ``recipes/evaluate.py``: what to evaluate, the grid, where episodes run."""
+
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hvla.configs import require
+from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, PAPER_WEAKNESS_LEVELS, EnvBackend
+from hvla.envs.tasks import EVAL_INIT_STATES, INIT_STATES_PER_TASK
+from hvla.evaluation import (
+    BETWEEN_LEVELS,
+    EXECUTORS,
+    SUITES,
+    Agent,
+    Condition,
+    ExpertAgent,
+    between_conditions,
+    multi_joint_conditions,
+    onset_conditions,
+    paper_conditions,
+    parse_checkpoint,
+)
+from hvla.evaluation.grid import cell_init_states
+from hvla.health import NUM_JOINTS
+
+
+@dataclass
+class EvaluateConfig:
+    """Evaluate checkpoints and the scripted expert on the task x joint x weakness grid."""
+
+    # save_pretrained directories, each NAME=PATH or PATH (named after its directory).
+    checkpoint: list[str] = field(default_factory=list)
+    # Checkpoints run this many actions of each chunk before re-planning (null: the whole chunk, as the paper).
+    execute_steps: int | None = None
+    # The scripted expert: aware (of health) and/or blind.
+    expert: list[str] = field(default_factory=list)
+    # The model the tables compare to (default: the first given).
+    baseline: str | None = None
+    # Suites of conditions: paper, between, multi, onset.
+    suites: list[str] = field(default_factory=lambda: ["paper"])
+    tasks: list[int] = field(default_factory=lambda: list(range(NUM_TASKS)))
+    # Degraded joints (empty: healthy only).
+    joints: list[int] = field(default_factory=lambda: list(range(NUM_JOINTS)))
+    # Weakness levels of the tables (paper and onset suites).
+    levels: list[float] = field(default_factory=lambda: list(PAPER_WEAKNESS_LEVELS))
+    # Weakness levels of the between suite.
+    between_levels: list[float] = field(default_factory=lambda: list(BETWEEN_LEVELS))
+    # Weakness of both joints in the multi suite.
+    multi_level: float = 0.5
+    # Env steps at which onset failures strike.
+    onset_steps: list[int] = field(default_factory=lambda: [60])
+    # Episodes per (task, condition) cell.
+    episodes: int = 10
+    # Episode k starts from init state first + k (mod 50); null: the evaluation split's start, 30.
+    first_init_state: int | None = None
+    max_episode_steps: int = MAX_EPISODE_STEPS
+    seed: int = 0
+    # Records, tables, plots and videos go here; re-running plays only what is missing.
+    out: Path = Path("outputs/eval")
+    # Where episodes run: inline, process, submitit, ray.
+    executor: str = "process"
+    env: EnvBackend = field(default_factory=EnvBackend)
+    # Jobs in parallel (default: one per core).
+    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    episodes_per_job: int = 8
+    # submitit: slurm or local (default: slurm if there, else local).
+    submitit_cluster: str | None = None
+    # submitit: KEY=VALUE options, e.g. slurm_partition=cpu.
+    submitit_option: list[str] = field(default_factory=list)
+    # ray: a running Ray cluster (default: start a local one).
+    ray_address: str | None = None
+    # Film episode 0 of these TASK:CONDITION cells, e.g. 0:J1-w0.5.
+    video_cells: list[str] = field(default_factory=list)
+    # Only rebuild the tables and plots from the records.
+    report_only: bool = False
+
+    def __post_init__(self) -> None:
+        if self.first_init_state is None:
+            self.first_init_state = EVAL_INIT_STATES.start
+        require(not set(self.expert) - {"aware", "blind"}, f"--expert takes aware and/or blind, got {self.expert}")
+        require(not set(self.suites) - set(SUITES), f"--suites must be among {list(SUITES)}, got {self.suites}")
+        require(self.executor in EXECUTORS, f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
+        bad_tasks = [t for t in self.tasks if t not in range(NUM_TASKS)]
+        require(self.tasks and not bad_tasks, f"--tasks must lie in 0..{NUM_TASKS - 1}, got {self.tasks}")
+        bad_joints = [j for j in self.joints if j not in range(NUM_JOINTS)]
+        require(not bad_joints, f"--joints must lie in 0..{NUM_JOINTS - 1}, got {bad_joints}")
+        for name in ("levels", "between_levels"):
+            require(all(0 < w <= 1 for w in getattr(self, name)), f"--{name} must lie in (0, 1], got {getattr(self, name)}")
+        require(0 < self.multi_level <= 1, f"--multi_level must lie in (0, 1], got {self.multi_level}")
+        require(all(s >= 0 for s in self.onset_steps), f"--onset_steps must be >= 0, got {self.onset_steps}")
+        for name in ("episodes", "max_episode_steps", "workers", "episodes_per_job"):
+            require(getattr(self, name) >= 1, f"--{name} must be >= 1, got {getattr(self, name)}")
+        require(0 <= self.first_init_state < INIT_STATES_PER_TASK,
+                f"--first_init_state must lie in 0..{INIT_STATES_PER_TASK - 1}, got {self.first_init_state}")
+        require(self.report_only or self.checkpoint or self.expert,
+                "nothing to evaluate: give --checkpoint and/or --expert (or --report_only true)")
+        self.submitit_options()
+        self.filmed_cells()
+        self.agents()
+        on_train_split = sorted(set(cell_init_states(self.episodes, self.first_init_state)) - set(EVAL_INIT_STATES))
+        if self.checkpoint and on_train_split:
+            warnings.warn(
+                f"--first_init_state {self.first_init_state} with --episodes {self.episodes} evaluates checkpoints on "
+                f"init states {on_train_split}, outside the evaluation split {EVAL_INIT_STATES.start}.."
+                f"{EVAL_INIT_STATES.stop - 1}: recipes train on those starts",
+                stacklevel=2,
+            )
+
+    def agents(self) -> list[Agent]:
+        """The checkpoints (checked to load) and experts, in the order given."""
+        checkpoints = [parse_checkpoint(c, self.execute_steps) for c in self.checkpoint]
+        return checkpoints + [ExpertAgent(kind == "aware") for kind in self.expert]
+
+    def conditions(self) -> list[Condition]:
+        suites = {
+            "paper": lambda: paper_conditions(self.joints, self.levels),
+            "between": lambda: between_conditions(self.joints, self.between_levels),
+            "multi": lambda: multi_joint_conditions(self.joints, self.multi_level),
+            "onset": lambda: onset_conditions(self.joints, self.levels, self.onset_steps),
+        }
+        return [condition for suite in self.suites for condition in suites[suite]()]
+
+    def filmed_cells(self) -> set[tuple[int, str]]:
+        """The (task, condition name) cells of ``video_cells``."""
+        names = {condition.name for condition in self.conditions()}
+        parsed = set()
+        for cell in self.video_cells:
+            task, sep, condition = cell.partition(":")
+            require(sep and task.isdigit() and int(task) in self.tasks and condition in names,
+                    f"--video_cells {cell!r}: expected TASK:CONDITION, task in {self.tasks}, one of {sorted(names)}")
+            parsed.add((int(task), condition))
+        return parsed
+
+    def submitit_options(self) -> dict:
+        parsed = {}
+        for option in self.submitit_option:
+            key, sep, value = option.partition("=")
+            require(bool(sep and key), f"--submitit_option {option!r}: expected KEY=VALUE")
+            parsed[key] = int(value) if value.isdigit() else value
+        return parsed
