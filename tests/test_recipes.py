@@ -1,54 +1,113 @@
-"""The recipes' command lines: what the main job runs when no flag is given."""
+"""The recipes' configurations and the library pieces they wire: what runs when no flag is given."""
 
-import importlib.util
+import dataclasses
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
+from hvla.configs import parse_config
+from hvla.configs.bc_finetune import SHIPPED_BASE, BCFinetuneConfig
+from hvla.configs.pretrain import PretrainConfig
+from hvla.configs.rl_refine import RLRefineConfig
+from hvla.data.caching import base_evaluation_dir, checkpoint_id, expert_labelled_data_root, finetune_data_root
+from hvla.evaluation.stats import DEGRADED_POOL, differences_beyond_noise
 from hvla.modules import PAPER_TRAINABLE_GROUPS
+from hvla.trainers import RefineConfig, TrainConfig, export_model
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-
-
-def load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+PRESETS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
 
 
 def test_bc_finetune_default_method_is_the_residual_with_two_dagger_rounds():
-    args = load_recipe("bc_finetune").parse_args([])
-    assert args.method == "residual-dagger"
-    assert args.trainable == ["health_projector", "health_residual"]
-    assert (args.health_residual, args.healthy_anchored, args.unclipped_targets, args.dagger_rounds) == (True, True, True, 2)
-    assert args.config == "cpu"
+    config = parse_config(BCFinetuneConfig, [])
+    assert config.method.trainable == ("health_projector", "health_residual")
+    assert (config.method.health_residual, config.method.healthy_anchored, config.train.clip_action_targets) == (True, True, False)
+    assert config.dagger.rounds == 2 and config.dagger.expert_share == 0.5
+    assert (config.train.steps, config.train.lr, config.train.warmup_steps) == (600, 1e-3, 50)
+    assert config.base == SHIPPED_BASE and config.eval.first_init_state == 30
+    assert (config.data.episodes_per_cell, config.data.healthy_per_task) == (1, 5)
 
 
-def test_bc_finetune_paper_method_trains_the_projector_and_action_queries_on_expert_data():
-    args = load_recipe("bc_finetune").parse_args(["--method", "paper"])
-    assert args.trainable == list(PAPER_TRAINABLE_GROUPS) == ["health_projector", "action_queries"]
-    assert (args.health_residual, args.healthy_anchored, args.unclipped_targets, args.dagger_rounds) == (False, False, False, 0)
+def test_bc_finetune_residual_dagger_preset_is_the_default():
+    assert parse_config(BCFinetuneConfig, ["--config_path", str(PRESETS / "bc_finetune/residual_dagger.yaml")]) == BCFinetuneConfig()
 
 
-def test_bc_finetune_flags_override_the_method():
-    recipe = load_recipe("bc_finetune")
-    args = recipe.parse_args(["--method", "paper", "--healthy-anchored", "--trainable", "health_projector", "--dagger-rounds", "1"])
-    assert (args.trainable, args.healthy_anchored, args.health_residual, args.dagger_rounds) == (["health_projector"], True, False, 1)
-    args = recipe.parse_args(["--no-unclipped-targets", "--dagger-rounds", "0"])
-    assert (args.unclipped_targets, args.dagger_rounds, args.health_residual) == (False, 0, True)
+def test_bc_finetune_paper_preset_trains_the_projector_and_action_queries_on_expert_data():
+    config = parse_config(BCFinetuneConfig, ["--config_path", str(PRESETS / "bc_finetune/paper.yaml")])
+    assert config.method.trainable == tuple(PAPER_TRAINABLE_GROUPS) == ("health_projector", "action_queries")
+    assert (config.method.health_residual, config.method.healthy_anchored, config.train.clip_action_targets) == (False, False, True)
+    assert config.dagger.rounds == 0 and config.train.steps == 600
 
 
-def test_bc_finetune_refuses_training_a_residual_it_does_not_have(capsys):
-    with pytest.raises(SystemExit):
-        load_recipe("bc_finetune").parse_args(["--no-health-residual"])
-    assert "--trainable health_residual needs the residual" in capsys.readouterr().err
+def test_flags_override_a_preset_field_by_field():
+    config = parse_config(BCFinetuneConfig, [
+        "--config_path", str(PRESETS / "bc_finetune/paper.yaml"), "--method.healthy_anchored", "true",
+        "--method.trainable", "[health_projector]", "--dagger.rounds", "1", "--train.steps", "1000",
+    ])
+    assert (config.method.trainable, config.method.healthy_anchored, config.method.health_residual) == (("health_projector",), True, False)
+    assert (config.dagger.rounds, config.train.steps, config.train.lr, config.train.warmup_steps) == (1, 1000, 1e-3, 50)
 
 
-@pytest.mark.parametrize("dagger_flags", [["--dagger-policy-first"], ["--expert-share", "0.8"]])
-def test_bc_finetune_refuses_dagger_settings_without_dagger_rounds(capsys, dagger_flags):
-    with pytest.raises(SystemExit):
-        load_recipe("bc_finetune").parse_args(["--method", "paper", *dagger_flags])
-    assert "set DAgger rounds" in capsys.readouterr().err
-    args = load_recipe("bc_finetune").parse_args(dagger_flags)
-    assert args.dagger_rounds == 2 and args.expert_share == (0.8 if "--expert-share" in dagger_flags else 0.5)
+def test_bc_finetune_refuses_training_a_residual_it_does_not_have():
+    with pytest.raises(SystemExit, match="--method.trainable health_residual needs the residual"):
+        parse_config(BCFinetuneConfig, ["--method.health_residual", "false"])
+
+
+def test_train_presets_are_the_paper_and_cpu_settings():
+    paper = parse_config(BCFinetuneConfig, ["--config_path", str(PRESETS / "bc_finetune/paper.yaml"),
+                                            "--train", f"include {PRESETS / 'train/paper.yaml'}"])
+    assert dataclasses.asdict(paper.train) == dataclasses.asdict(TrainConfig.paper())
+    finetune = parse_config(BCFinetuneConfig, ["--train", f"include {PRESETS / 'train/cpu_finetune.yaml'}"])
+    assert finetune.train == BCFinetuneConfig().train
+    pretrain = parse_config(PretrainConfig, ["--train", f"include {PRESETS / 'train/cpu_pretrain.yaml'}"])
+    assert pretrain.train == PretrainConfig().train and pretrain.train.steps == 3000
+
+
+def test_rl_refine_tiny_preset_is_refine_config_tiny(tmp_path):
+    checkpoint = tmp_path / "bc"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text('{"config": {"use_health": true}}')
+    config = parse_config(RLRefineConfig, ["--checkpoint", str(checkpoint), "--config_path", str(PRESETS / "rl_refine/tiny.yaml")])
+    assert config.refine == RefineConfig.tiny()
+
+
+def test_cache_names_follow_the_plan_and_the_checkpoint(tmp_path):
+    assert finetune_data_root(1, 5).name.startswith("finetune_expert")
+    assert finetune_data_root(2, 5) != finetune_data_root(1, 5) != finetune_data_root(1, 5, execution_noise=0.3)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text((SHIPPED_BASE / "config.json").read_text().replace("model-", "model-0"))
+    assert checkpoint_id(SHIPPED_BASE) == checkpoint_id(SHIPPED_BASE) != checkpoint_id(other)
+    assert checkpoint_id(SHIPPED_BASE) in finetune_data_root(1, 5, policy_first=SHIPPED_BASE).name
+    assert base_evaluation_dir(SHIPPED_BASE, None) != base_evaluation_dir(SHIPPED_BASE, 4)
+    data = finetune_data_root(1, 5)
+    assert expert_labelled_data_root(data, SHIPPED_BASE, 0.5) != expert_labelled_data_root(data, other, 0.5)
+    assert expert_labelled_data_root(data, SHIPPED_BASE, 0.5) != expert_labelled_data_root(data, SHIPPED_BASE, 0.5, policy_first=True)
+
+
+def test_differences_beyond_noise_lists_the_significant_cells_and_the_pool():
+    paired = pd.DataFrame([
+        {"condition": "J1-w0.9", "pairs": 10, "model_successes": 9, "baseline_successes": 1, "p_value": 0.004},
+        {"condition": "J3-w0.9", "pairs": 10, "model_successes": 1, "baseline_successes": 9, "p_value": 0.004},
+        {"condition": "J5-w0.9", "pairs": 10, "model_successes": 6, "baseline_successes": 5, "p_value": 1.0},
+        {"condition": DEGRADED_POOL, "pairs": 30, "model_successes": 16, "baseline_successes": 15, "p_value": 1.0},
+    ])
+    better, worse, pooled = differences_beyond_noise(paired).splitlines()
+    assert "J1-w0.9 (1 -> 9 of 10" in better and "J3" not in better and "J5" not in better
+    assert "J3-w0.9 (9 -> 1 of 10" in worse and "J1" not in worse
+    assert pooled.startswith(f"pooled: {DEGRADED_POOL} (15 -> 16 of 30")
+
+
+def test_export_replaces_an_earlier_export_entirely(tmp_path):
+    destination = tmp_path / "checkpoints" / "base"
+    destination.mkdir(parents=True)
+    (destination / "model-old.safetensors").write_bytes(b"old")
+    (destination / "config.json").write_text("old")
+    model = tmp_path / "run" / "model"
+    model.mkdir(parents=True)
+    (model / "model-new.safetensors").write_bytes(b"new")
+    (model / "config.json").write_text("new")
+    export_model(model, destination)
+    assert sorted(p.name for p in destination.iterdir()) == ["config.json", "model-new.safetensors"]
+    assert (destination / "config.json").read_text() == "new"
+    assert sorted(p.name for p in destination.parent.iterdir()) == ["base"]

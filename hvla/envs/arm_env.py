@@ -20,7 +20,6 @@ Keys (shown for batch_size ``[]``; ``num_envs=N`` puts a leading ``[N]`` on all 
   (see :mod:`hvla.envs.health_transforms`) can change it mid-episode.
 """
 
-import argparse
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,30 +52,22 @@ def make_simulation(backend: str, image_size: int, cameras: tuple[str, ...], **o
 
 @dataclass(frozen=True)
 class EnvBackend:
-    """A simulation backend and its options as a small picklable value (what worker processes get).
+    """A simulation backend and its options as a small picklable value (what worker processes get, and the
+    recipes' ``env`` sub-config).
 
     ``EnvBackend("libero", fast_render=True).make_env(cameras=())`` builds a ``DegradedArmEnv``.
     """
 
+    # The simulator: mujoco (ours) or libero (LIBERO-Spatial, the libero extra).
     name: str = "mujoco"
-    #: LIBERO only: shadows, reflections, skybox and multisampling off (our suite renders so always).
+    # LIBERO only: shadows, reflections, skybox and multisampling off (our suite renders so always).
     fast_render: bool = False
 
     def __post_init__(self) -> None:
         if self.name not in ENV_BACKENDS:
-            raise ValueError(f"unknown env backend {self.name!r}; available: {ENV_BACKENDS}")
+            raise ValueError(f"unknown env backend {self.name!r} (--env.name); available: {ENV_BACKENDS}")
         if self.fast_render and self.name != "libero":
-            raise ValueError("fast_render is a LIBERO option (our suite always renders without shadows)")
-
-    @staticmethod
-    def add_arguments(parser: argparse.ArgumentParser) -> None:
-        """``--backend`` and ``--fast-render``, for recipes; read back with :meth:`from_args`."""
-        parser.add_argument("--backend", choices=ENV_BACKENDS, default="mujoco", help="simulator: ours or LIBERO")
-        parser.add_argument("--fast-render", action="store_true", help="LIBERO: no shadows/reflections/skybox/MSAA")
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> "EnvBackend":
-        return cls(args.backend, args.fast_render)
+            raise ValueError("--env.fast_render is a LIBERO option (our suite always renders without shadows)")
 
     def make_env(self, **env_kwargs: Any) -> "DegradedArmEnv":
         options = {"fast_render": True} if self.fast_render else {}

@@ -1,0 +1,9 @@
+# A smoke test of the whole pipeline in seconds (RefineConfig.tiny()): two iterations of four
+# 16-step episodes. Add --eval.episodes_per_cell 0 to skip the evaluations.
+refine:
+  iterations: 2
+  episodes_per_iteration: 4
+  group_size: 2
+  max_episode_steps: 16
+  ppo_epochs: 2
+  minibatch_size: 4
