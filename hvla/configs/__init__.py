@@ -25,10 +25,10 @@ Config = TypeVar("Config")
 
 
 def parse_config(config_class: type[Config], args: Sequence[str] | None = None) -> Config:
-    """``config_class`` from ``args`` (default: ``sys.argv[1:]``); an invalid value exits with its message."""
+    """``config_class`` from ``args`` (default: ``sys.argv[1:]``); an invalid value or a missing file exits with its message."""
     try:
         return draccus.parse(config_class, args=args)
-    except (DecodingError, ParsingError) as error:
+    except (DecodingError, ParsingError, FileNotFoundError) as error:
         while isinstance(error.__cause__, (DecodingError, ParsingError, ValueError)):
             error = error.__cause__
         sys.exit(f"error: {error}")

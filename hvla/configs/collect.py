@@ -3,7 +3,6 @@
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -27,9 +26,8 @@ class CollectRecordingConfig(RecordingConfig):
 class CollectConfig:
     """Record episodes of the degraded arm into a local LeRobot v3 dataset, from the training init states."""
 
-    # paper: every joint x weakness level, 2 episodes each, plus 50 healthy; grid: task x joint x level x
-    # episodes_per_cell; random: random single- or multi-joint health; healthy: episodes_per_task per task.
-    plan: Literal["paper", "grid", "random", "healthy"] = "paper"
+    # paper (joint x level x 2, plus 50 healthy), grid (task x joint x level), random (random health) or healthy.
+    plan: str = "paper"
     # grid plan: episodes per task x joint x level.
     episodes_per_cell: int = 2
     # healthy plan: episodes per task.
