@@ -82,8 +82,10 @@ def main(config: BCFinetuneConfig) -> None:
     evaluation = config.eval
     out = config.output / "evaluation"
     shutil.rmtree(out, ignore_errors=True)
-    grid = dict(conditions=paper_conditions(evaluation.joints, PAPER_WEAKNESS_LEVELS), workers=evaluation.workers,
-                episodes_per_cell=evaluation.episodes_per_cell, first_init_state=evaluation.first_init_state)
+    grid = {
+        "conditions": paper_conditions(evaluation.joints, PAPER_WEAKNESS_LEVELS), "workers": evaluation.workers,
+        "episodes_per_cell": evaluation.episodes_per_cell, "first_init_state": evaluation.first_init_state,
+    }
     ours = evaluate_grid([CheckpointAgent(result.model_dir, "health-conditioned", evaluation.execute_steps)], out=out, **grid)
     base_dir = base_evaluation_dir(config.base, evaluation.execute_steps)
     base_records = evaluate_grid([CheckpointAgent(config.base, "base", evaluation.execute_steps)], out=base_dir, **grid)

@@ -31,7 +31,15 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.configs import parse_config
 from hvla.configs.evaluate import EvaluateConfig
 from hvla.envs import NUM_TASKS, PAPER_WEAKNESS_LEVELS
-from hvla.evaluation import RECORDS_FILE, Agent, evaluate, grid_episodes, make_executor, read_records, write_report
+from hvla.evaluation import (
+    RECORDS_FILE,
+    Agent,
+    evaluate,
+    grid_episodes,
+    make_executor,
+    read_records,
+    write_report,
+)
 from hvla.health import NUM_JOINTS
 
 #: Episodes of the paper's protocol for one model: 10 tasks x 29 conditions x 10 episodes.

@@ -25,7 +25,14 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.configs import parse_config
 from hvla.configs.rl_refine import RLRefineConfig
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
-from hvla.evaluation import CheckpointAgent, comparison_table, evaluate_grid, paper_conditions, to_markdown, write_report
+from hvla.evaluation import (
+    CheckpointAgent,
+    comparison_table,
+    evaluate_grid,
+    paper_conditions,
+    to_markdown,
+    write_report,
+)
 from hvla.keys import CHUNK_SIZE
 from hvla.modules import HealthConditionedVLA
 from hvla.trainers.rl import RefineConfig, refine

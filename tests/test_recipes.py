@@ -10,7 +10,12 @@ from hvla.configs import parse_config
 from hvla.configs.bc_finetune import SHIPPED_BASE, BCFinetuneConfig
 from hvla.configs.pretrain import PretrainConfig
 from hvla.configs.rl_refine import RLRefineConfig
-from hvla.data.caching import base_evaluation_dir, checkpoint_id, expert_labelled_data_root, finetune_data_root
+from hvla.data.caching import (
+    base_evaluation_dir,
+    checkpoint_id,
+    expert_labelled_data_root,
+    finetune_data_root,
+)
 from hvla.evaluation.stats import DEGRADED_POOL, differences_beyond_noise
 from hvla.modules import PAPER_TRAINABLE_GROUPS
 from hvla.trainers import RefineConfig, TrainConfig, export_model

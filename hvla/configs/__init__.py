@@ -10,7 +10,6 @@ the recipe before it records, trains or writes anything.
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TypeVar
 
 import draccus
 from draccus.utils import DecodingError, ParsingError
@@ -21,10 +20,8 @@ from hvla.health import NUM_JOINTS
 from hvla.keys import CHUNK_SIZE
 from hvla.trainers.bc import TrainConfig
 
-Config = TypeVar("Config")
 
-
-def parse_config(config_class: type[Config], args: Sequence[str] | None = None) -> Config:
+def parse_config[Config](config_class: type[Config], args: Sequence[str] | None = None) -> Config:
     """``config_class`` from ``args`` (default: ``sys.argv[1:]``); an invalid value or a missing file exits with its message."""
     try:
         return draccus.parse(config_class, args=args)

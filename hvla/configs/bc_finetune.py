@@ -4,7 +4,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hvla.configs import EvalConfig, check_train_config, require
-from hvla.data.collection import EpisodeSpec, grid_plan, healthy_plan, with_execution_noise
+from hvla.data.collection import (
+    EpisodeSpec,
+    grid_plan,
+    healthy_plan,
+    with_execution_noise,
+)
 from hvla.envs.tasks import check_init_states
 from hvla.trainers.bc import TrainConfig
 from hvla.trainers.dagger import DaggerConfig, MethodConfig

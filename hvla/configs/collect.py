@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from hvla.configs import require
-from hvla.data.collection import EpisodeSpec, grid_plan, healthy_plan, paper_plan, random_plan, with_execution_noise
+from hvla.data.collection import (
+    EpisodeSpec,
+    grid_plan,
+    healthy_plan,
+    paper_plan,
+    random_plan,
+    with_execution_noise,
+)
 from hvla.data.configuration import RecordingConfig
 from hvla.envs import EnvBackend
 from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
@@ -50,7 +57,8 @@ class CollectConfig:
     workers: int = 1
 
     def __post_init__(self) -> None:
-        require(self.plan in ("paper", "grid", "random", "healthy"), f"--plan must be paper, grid, random or healthy, got {self.plan!r}")
+        plans = ("paper", "grid", "random", "healthy")
+        require(self.plan in plans, f"--plan must be one of {plans}, got {self.plan!r}")
         for name in ("episodes_per_cell", "episodes_per_task", "episodes", "workers"):
             require(getattr(self, name) >= 1, f"--{name} must be >= 1, got {getattr(self, name)}")
         require(1 <= self.max_joints <= NUM_JOINTS, f"--max_joints must lie in 1..{NUM_JOINTS}, got {self.max_joints}")

@@ -24,7 +24,8 @@ class HealthyDataConfig:
 
     def __post_init__(self) -> None:
         require(self.episodes_per_task >= 1, f"--data.episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        require(self.noisy_episodes_per_task >= 0, f"--data.noisy_episodes_per_task must be >= 0, got {self.noisy_episodes_per_task}")
+        require(self.noisy_episodes_per_task >= 0,
+                f"--data.noisy_episodes_per_task must be >= 0, got {self.noisy_episodes_per_task}")
         require(0.0 <= self.execution_noise <= 1.0, f"--data.execution_noise must lie in [0, 1], got {self.execution_noise}")
         check_init_states([s.init_state_id for s in healthy_plan(self.episodes_per_task)], "train", "--data.episodes_per_task")
         check_init_states(
@@ -81,4 +82,5 @@ class PretrainConfig:
         check_train_config(self.train)
         require(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
         require(self.threads >= 1, f"--threads must be >= 1, got {self.threads}")
-        require(self.init is None or (self.init / "config.json").is_file(), f"--init {self.init}: no checkpoint there (missing config.json)")
+        require(self.init is None or (self.init / "config.json").is_file(),
+                f"--init {self.init}: no checkpoint there (missing config.json)")

@@ -46,12 +46,16 @@ class RLRefineConfig:
         refine = self.refine
         for name in ("iterations", "episodes_per_iteration", "ppo_epochs", "minibatch_size", "max_episode_steps", "num_envs"):
             require(getattr(refine, name) >= 1, f"--refine.{name} must be >= 1, got {getattr(refine, name)}")
-        require(refine.lr > 0 and refine.critic_lr > 0, f"--refine.lr and --refine.critic_lr must be > 0, got {refine.lr}, {refine.critic_lr}")
+        for name in ("lr", "critic_lr"):
+            require(getattr(refine, name) > 0, f"--refine.{name} must be > 0, got {getattr(refine, name)}")
         low, high = refine.weakness
-        require(0.0 <= low <= high <= 1.0, f"--refine.weakness must be [low, high] with 0 <= low <= high <= 1, got {list(refine.weakness)}")
+        require(0.0 <= low <= high <= 1.0,
+                f"--refine.weakness must be [low, high] with 0 <= low <= high <= 1, got {list(refine.weakness)}")
         bad = [n for n in refine.num_degraded if n not in range(1, NUM_JOINTS + 1)]
-        require(refine.num_degraded and not bad, f"--refine.num_degraded must be counts in 1..{NUM_JOINTS}, got {list(refine.num_degraded)}")
-        require(0.0 <= refine.healthy_probability <= 1.0, f"--refine.healthy_probability must lie in [0, 1], got {refine.healthy_probability}")
+        require(bool(refine.num_degraded) and not bad,
+                f"--refine.num_degraded must be counts in 1..{NUM_JOINTS}, got {list(refine.num_degraded)}")
+        require(0.0 <= refine.healthy_probability <= 1.0,
+                f"--refine.healthy_probability must lie in [0, 1], got {refine.healthy_probability}")
         require(self.threads >= 1, f"--threads must be >= 1, got {self.threads}")
         manifest = self.checkpoint / "config.json"
         require(manifest.is_file(), f"--checkpoint {self.checkpoint}: no checkpoint there (missing config.json); make the "

@@ -2,7 +2,12 @@
 on-policy refinement (:mod:`~hvla.trainers.rl`), sharing one checkpoint module (:mod:`~hvla.trainers.checkpointing`)."""
 
 from hvla.trainers.bc import StepBatchSampler, TrainConfig, TrainResult, train
-from hvla.trainers.checkpointing import TRAINER_STATE, latest_checkpoint, load_policy_weights, publish_checkpoint
+from hvla.trainers.checkpointing import (
+    TRAINER_STATE,
+    latest_checkpoint,
+    load_policy_weights,
+    publish_checkpoint,
+)
 from hvla.trainers.dagger import DaggerConfig, MethodConfig, dagger, fine_tune
 from hvla.trainers.export import export_model
 from hvla.trainers.rl import RefineConfig, RefineResult, refine
