@@ -18,7 +18,6 @@ from hvla.envs.tasks import INIT_STATES_PER_TASK, check_init_states
 from hvla.evaluation.grid import cell_init_states
 from hvla.health import NUM_JOINTS
 from hvla.keys import CHUNK_SIZE
-from hvla.trainers.bc import TrainConfig
 
 
 def parse_config[Config](config_class: type[Config], args: Sequence[str] | None = None) -> Config:
@@ -35,18 +34,6 @@ def require(condition: bool, message: str) -> None:
     """Raise ValueError with ``message`` (which names the flag and its allowed values) unless ``condition``."""
     if not condition:
         raise ValueError(message)
-
-
-def check_train_config(train: TrainConfig, flag: str = "--train") -> None:
-    """The optimisation settings a run can start with."""
-    for name in ("steps", "batch_size", "grad_accumulation", "log_every", "checkpoint_every"):
-        require(getattr(train, name) >= 1, f"{flag}.{name} must be >= 1, got {getattr(train, name)}")
-    require(train.lr > 0, f"{flag}.lr must be > 0, got {train.lr}")
-    require(train.warmup_steps >= 0, f"{flag}.warmup_steps must be >= 0, got {train.warmup_steps}")
-    require(train.decay_step is None or train.decay_step >= 0, f"{flag}.decay_step must be >= 0 or null, got {train.decay_step}")
-    require(0 < train.decay_factor <= 1, f"{flag}.decay_factor must lie in (0, 1], got {train.decay_factor}")
-    require(train.num_workers >= 0, f"{flag}.num_workers must be >= 0, got {train.num_workers}")
-    require(train.grad_clip is None or train.grad_clip > 0, f"{flag}.grad_clip must be > 0 or null, got {train.grad_clip}")
 
 
 @dataclass

@@ -3,7 +3,7 @@
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hvla.configs import EvalConfig, check_train_config, require
+from hvla.configs import EvalConfig, require
 from hvla.data.collection import (
     EpisodeSpec,
     grid_plan,
@@ -92,7 +92,6 @@ class BCFinetuneConfig:
     logger: str = "csv"
 
     def __post_init__(self) -> None:
-        check_train_config(self.train)
         require(self.eval.episodes_per_cell >= 1, f"--eval.episodes_per_cell must be >= 1, got {self.eval.episodes_per_cell}")
         require(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
         require(self.threads >= 1, f"--threads must be >= 1, got {self.threads}")

@@ -3,7 +3,7 @@
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hvla.configs import EvalConfig, check_train_config, require
+from hvla.configs import EvalConfig, require
 from hvla.data.collection import EpisodeSpec, healthy_plan, with_execution_noise
 from hvla.envs.tasks import check_init_states
 from hvla.trainers.bc import TrainConfig
@@ -79,7 +79,6 @@ class PretrainConfig:
     logger: str = "csv"
 
     def __post_init__(self) -> None:
-        check_train_config(self.train)
         require(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
         require(self.threads >= 1, f"--threads must be >= 1, got {self.threads}")
         require(self.init is None or (self.init / "config.json").is_file(),

@@ -27,13 +27,14 @@ from hvla.evaluation.grid import (
     onset_conditions,
     paper_conditions,
 )
-from hvla.evaluation.protocol import RunStats, evaluate, evaluate_grid, write_report
-from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, read_records
+from hvla.evaluation.protocol import RunStats, agent_ids, evaluate, evaluate_grid, write_report
+from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, agent_id, latest_agents, read_records
 from hvla.evaluation.runner import EpisodeRunner, EvalJob, run_job, write_rollout_video
 from hvla.evaluation.stats import (
     DEGRADED_POOL,
     Cell,
     cell_summary,
+    differences_beyond_noise,
     mcnemar_exact_p,
     paired_differences,
     wilson_interval,
@@ -76,6 +77,10 @@ __all__ = [
     "conditions_table",
     "episode_seed",
     "evaluate",
+    "agent_id",
+    "agent_ids",
+    "latest_agents",
+    "differences_beyond_noise",
     "grid_episodes",
     "make_executor",
     "multi_joint_conditions",

@@ -145,6 +145,8 @@ def evaluate(
     names = [agent.name for agent in agents]
     if len(set(names)) != len(names):
         raise ValueError(f"agent names must be unique, got {names}")
+    if max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
     ids = agent_ids(agents, max_episode_steps, backend)
     with exclusive_run(out):
         records = RecordsFile(out / RECORDS_FILE)

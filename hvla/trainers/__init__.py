@@ -4,6 +4,7 @@ on-policy refinement (:mod:`~hvla.trainers.rl`), sharing one checkpoint module (
 from hvla.trainers.bc import StepBatchSampler, TrainConfig, TrainResult, train
 from hvla.trainers.checkpointing import (
     TRAINER_STATE,
+    CorruptCheckpointError,
     latest_checkpoint,
     load_policy_weights,
     publish_checkpoint,
@@ -14,6 +15,7 @@ from hvla.trainers.rl import RefineConfig, RefineResult, refine
 
 __all__ = [
     "TRAINER_STATE",
+    "CorruptCheckpointError",
     "DaggerConfig",
     "MethodConfig",
     "RefineConfig",

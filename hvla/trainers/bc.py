@@ -33,26 +33,52 @@ from hvla.trainers.checkpointing import check_same_settings, load_checkpoint, sa
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings. ``paper()`` is the paper's fine-tuning recipe."""
+    """Optimisation settings of :func:`train`; ``paper()`` is the paper's fine-tuning recipe.
 
+    Every field is checked on construction, so a bad value fails before any data is read.
+    """
+
+    # Optimiser steps.
     steps: int = 2000
+    # Frames per micro-batch.
     batch_size: int = 32
+    # Micro-batches per optimiser step (the effective batch is batch_size x grad_accumulation).
     grad_accumulation: int = 1
+    # Peak learning rate (AdamW).
     lr: float = 3e-4
+    # AdamW weight decay.
     weight_decay: float = 0.01
+    # Linear warm-up steps.
     warmup_steps: int = 100
-    #: The learning rate is multiplied by ``decay_factor`` from this optimiser step on (None: never).
+    # The learning rate is multiplied by decay_factor from this optimiser step on (null: never).
     decay_step: int | None = None
+    # Learning-rate factor from decay_step on, in (0, 1].
     decay_factor: float = 0.1
+    # Gradient-norm clip (null: none).
     grad_clip: float | None = 1.0
-    #: Clip normalised action targets to [-1, 1] (BOUNDS_Q99). Off for fine-tuning a frozen head's
-    #: statistics on degraded data: compensating a weak joint takes larger commands than the
-    #: healthy data that made those statistics ever used, and a clipped target cannot teach them.
+    # Clip normalised action targets to [-1, 1] (BOUNDS_Q99). Off for fine-tuning a frozen head's
+    # statistics on degraded data: compensating a weak joint takes larger commands than the
+    # healthy data that made those statistics ever used, and a clipped target cannot teach them.
     clip_action_targets: bool = True
+    # Seed of the weights' initialisation and of the batch order.
     seed: int = 0
+    # DataLoader worker processes.
     num_workers: int = 2
+    # Log the loss every this many steps.
     log_every: int = 20
+    # Publish a resumable checkpoint every this many steps.
     checkpoint_every: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "grad_accumulation", "log_every", "checkpoint_every"):
+            _require(getattr(self, name) >= 1, f"--train.{name} must be >= 1, got {getattr(self, name)}")
+        _require(self.lr > 0, f"--train.lr must be > 0, got {self.lr}")
+        _require(self.weight_decay >= 0, f"--train.weight_decay must be >= 0, got {self.weight_decay}")
+        _require(self.warmup_steps >= 0, f"--train.warmup_steps must be >= 0, got {self.warmup_steps}")
+        _require(self.decay_step is None or self.decay_step >= 0, f"--train.decay_step must be >= 0 or null, got {self.decay_step}")
+        _require(0 < self.decay_factor <= 1, f"--train.decay_factor must lie in (0, 1], got {self.decay_factor}")
+        _require(self.num_workers >= 0, f"--train.num_workers must be >= 0, got {self.num_workers}")
+        _require(self.grad_clip is None or self.grad_clip > 0, f"--train.grad_clip must be > 0 or null, got {self.grad_clip}")
 
     @classmethod
     def paper(cls) -> "TrainConfig":
@@ -63,6 +89,11 @@ class TrainConfig:
         warmup = min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
         decay = self.decay_factor if self.decay_step is not None and step >= self.decay_step else 1.0
         return warmup * decay
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
 
 
 class StepBatchSampler(Sampler[list[int]]):

@@ -44,37 +44,57 @@ HEADS_FILE = "rl_heads.safetensors"
 class RefineConfig:
     """Settings of :func:`refine`. Defaults are the CPU run; ``tiny()`` is a smoke test."""
 
+    # PPO iterations (one batch of episodes, then ppo_epochs passes over it).
     iterations: int = 200
-    #: Whole episodes collected per iteration (a multiple of ``group_size`` for ``"group"``).
+    # Whole episodes collected per iteration (a multiple of group_size for "group").
     episodes_per_iteration: int = 16
-    #: ``"group"``: GRPO-style, (R - mean) / std of the episode returns of ``group_size`` rollouts
-    #: from one (task, init state, health); ``"gae"``: GAE(gamma, lmbda) with the value head.
+    # "group": GRPO-style, (R - mean) / std of the episode returns of group_size rollouts
+    # from one (task, init state, health); "gae": GAE(gamma, lmbda) with the value head.
     advantage: Literal["group", "gae"] = "group"
+    # Rollouts per start in a GRPO group.
     group_size: int = 4
-    #: Skip groups that all failed or all succeeded (zero advantage everywhere).
+    # Skip groups that all failed or all succeeded (zero advantage everywhere).
     drop_uniform_groups: bool = True
+    # Discount per decision (one decision is one chunk).
     gamma: float = 0.99
+    # GAE's lambda.
     lmbda: float = 0.95
+    # PPO's ratio clip.
     clip_epsilon: float = 0.2
+    # Passes over each batch.
     ppo_epochs: int = 4
+    # Decisions per PPO minibatch.
     minibatch_size: int = 32
+    # Learning rate of the policy's trainable groups and the log-std.
     lr: float = 1e-4
+    # Learning rate of the value head.
     critic_lr: float = 1e-3
+    # AdamW weight decay.
     weight_decay: float = 0.0
+    # Gradient-norm clip (null: none).
     grad_clip: float | None = 1.0
+    # Initial std of the chunk Gaussian, in normalised action units.
     init_std: float = 0.1
+    # Entropy bonus coefficient.
     entropy_coeff: float = 0.0
+    # Hidden width of the value head.
     value_hidden_dim: int = 128
-    #: Coefficient c of the potential-based shaping c (gamma phi(s') - phi(s)), phi = -|bowl - plate| (m);
-    #: ``"gae"`` only: group advantages would normalise return differences as small as physics noise to +-1.
+    # Coefficient c of the potential-based shaping c (gamma phi(s') - phi(s)), phi = -|bowl - plate| (m);
+    # "gae" only: group advantages would normalise return differences as small as physics noise to +-1.
     shaping_coef: float = 0.0
-    #: Health per episode: a ``HealthDistribution`` with these fields and continuous weakness (see ``health``).
+    # Health per episode: the numbers of degraded joints drawn from (uniformly), ...
     num_degraded: tuple[int, ...] = (1, 2)
+    # ... their weakness, uniform in this range, ...
     weakness: tuple[float, float] = (0.2, 0.95)
+    # ... and the share of healthy episodes (the HealthDistribution of the health property).
     healthy_probability: float = 0.1
+    # Step limit of an episode.
     max_episode_steps: int = 220
+    # Envs stepped in parallel processes.
     num_envs: int = 1
+    # Seed of the starts, the health draws and the Gaussian.
     seed: int = 0
+    # Publish a resumable checkpoint every this many iterations.
     checkpoint_every: int = 10
 
     def __post_init__(self) -> None:
