@@ -233,7 +233,7 @@ def test_health_residual_starts_at_zero_and_keeps_healthy_chunks_exactly():
     healthy[HEALTH_KEY][:] = 1.0
     assert torch.equal(conditioned(healthy.clone())[NORMALIZED_CHUNK_KEY], blind(healthy.clone())[NORMALIZED_CHUNK_KEY])
     assert "health_residual" in conditioned.parameter_groups()
-    # README's count at the shipped width: Linear(C A + d + 7 knots, hidden) + Linear(hidden, C A).
+    # docs/policy.md's count at the shipped width: Linear(C A + d + 7 knots, hidden) + Linear(hidden, C A).
     shipped = HealthResidual(chunk_size=8, action_dim=7, token_width=128, hidden_dim=128)
     assert sum(p.numel() for p in shipped.parameters()) == (56 + 128 + 7 * 5) * 128 + 128 + 128 * 56 + 56 == 35_384
     with pytest.raises(ValueError, match="health_residual needs use_health=True"):

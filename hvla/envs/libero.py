@@ -40,8 +40,8 @@ _SETTLE_ACTION = np.r_[np.zeros(ACTION_DIM - 1), -1.0]
 class LiberoConfig:
     """Which LIBERO suite, what it renders and how it resets.
 
-    ``fast_render`` turns off shadows, reflections, the skybox and multisampling (2-3x faster
-    two-camera steps on a CPU) but changes what a policy pretrained on LIBERO's images sees, so
+    ``fast_render`` turns off shadows, reflections, the skybox and multisampling (faster
+    two-camera steps on a CPU: ``docs/results.md``) but changes what a policy pretrained on LIBERO's images sees, so
     it is off by default. ``hard_reset=False`` keeps the model between episodes (faster resets;
     LIBERO's own default rebuilds it).
     """

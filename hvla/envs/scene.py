@@ -11,8 +11,7 @@ Visual settings are chosen for software rendering: no shadows, no multisampling,
 reflections, no skybox, no visible planes, coarse tessellation (see ``benchmarks/env_throughput.py``).
 Boxes are drawn as 12 triangles (``numquads="1"``; MuJoCo's default splits each face into 4x4
 quads for per-vertex lighting): the lights are directional without specular, so a face's shade
-is constant anyway; it makes a two-camera frame 1.5-2x cheaper and changes about 0.003% of the
-pixels (edge tie-breaks).
+is constant anyway; it makes a two-camera frame cheaper and changes only edge tie-breaks.
 """
 
 from dataclasses import dataclass

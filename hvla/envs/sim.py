@@ -166,7 +166,8 @@ class MultiCameraRenderer:
     """Renders several fixed cameras side by side in one offscreen pass with one read-back.
 
     The images are pixel-identical to one ``mujoco.Renderer`` call per camera (tested), and
-    about 25% cheaper in software GL, where per-call overhead is a large part of a small frame.
+    cheaper in software GL, where per-call overhead is a large part of a small frame
+    (``benchmarks/env_throughput.py`` compares).
     Needs an offscreen framebuffer ``size * len(cameras)`` wide (``scene_xml`` sizes it).
     """
 
