@@ -15,6 +15,10 @@ from torchrl.data.vla import (
 )
 
 HEALTH_KEY: NestedKey = ("observation", "health")
+#: The arm's seven joint angles (rad) and velocities (rad/s), J0..J6: proprioception for
+#: estimators and per-step controllers; the policy's own state stays ``STATE_KEY``.
+JOINT_POS_KEY: NestedKey = ("observation", "joint_pos")
+JOINT_VEL_KEY: NestedKey = ("observation", "joint_vel")
 #: Camera names, in the order models and datasets use them.
 CAMERAS: tuple[str, ...] = ("agentview", "wrist")
 #: eef position (3), eef axis-angle (3), gripper finger qpos (2), as LIBERO.
@@ -40,6 +44,8 @@ __all__ = [
     "HEALTH_KEY",
     "IMAGE_KEY",
     "INSTRUCTION_KEY",
+    "JOINT_POS_KEY",
+    "JOINT_VEL_KEY",
     "STATE_DIM",
     "STATE_KEY",
     "image_key",

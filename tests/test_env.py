@@ -213,7 +213,23 @@ def test_torchrl_specs_and_vla_schema():
         assert rollout["observation", "image", "wrist"].dtype == torch.uint8
         assert rollout["observation", "state"].shape == (3, 8)
         assert rollout["observation", "health"].shape == (3, 7)
+        assert rollout["observation", "joint_pos"].shape == rollout["observation", "joint_vel"].shape == (3, 7)
         assert rollout[0]["language_instruction"] == "pick up the black bowl on the cookie box and place it on the plate"
+    finally:
+        env.close()
+
+
+def test_joint_proprioception_is_the_arm_joints_in_force():
+    env = DegradedArmEnv(task_id=0, cameras=(), seed=0, max_episode_steps=20)
+    try:
+        tensordict = env.reset()
+        np.testing.assert_array_equal(tensordict["observation", "joint_pos"].numpy(), env.sim.data.qpos[:7].astype(np.float32))
+        tensordict["action"] = torch.tensor([0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0])
+        step = env.step(tensordict)["next"]
+        np.testing.assert_array_equal(step["observation", "joint_pos"].numpy(), env.sim.data.qpos[:7].astype(np.float32))
+        np.testing.assert_array_equal(step["observation", "joint_vel"].numpy(), env.sim.data.qvel[:7].astype(np.float32))
+        assert step["observation", "joint_vel"].abs().max() > 0.01  # the arm moved down
+        assert not torch.equal(step["observation", "joint_pos"], tensordict["observation", "joint_pos"])
     finally:
         env.close()
 
@@ -433,6 +449,7 @@ def test_gymnasium_registration():
     try:
         obs, info = env.reset(seed=0, options={"health": health_from_weakness(2, 0.5)})
         assert obs["agentview"].shape == (32, 32, 3) and obs["health"][2] == pytest.approx(0.5)
+        assert env.observation_space.contains(obs) and obs["joint_pos"].shape == (7,)
         assert "ramekin" in info["instruction"]
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert reward == 0.0 and not terminated and "is_success" in info

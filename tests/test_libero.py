@@ -48,6 +48,11 @@ def test_libero_speaks_our_schema(env):
     assert "black bowl" in td["language_instruction"]
     # The 8-D state is LIBERO's: eef position (the table is ~0.9 m up), axis-angle, finger qpos.
     assert 0.9 < td["observation", "state"][2] < 1.4
+    # Joint proprioception is robosuite's robot0_joint_pos / _vel.
+    now = env.rollout(1, tensordict=_reset(env, np.ones(7)), auto_reset=False)[0]["next"]
+    robot, data = env.sim._env.env.robots[0], env.sim.data  # after the reset: a hard reset rebuilds both
+    np.testing.assert_allclose(now["observation", "joint_pos"].numpy(), data.qpos[robot._ref_joint_pos_indexes], rtol=1e-6)
+    np.testing.assert_allclose(now["observation", "joint_vel"].numpy(), data.qvel[robot._ref_joint_vel_indexes], rtol=1e-6)
 
 
 def test_health_is_reapplied_after_every_hard_reset(env):

@@ -8,7 +8,9 @@ Keys (shown for batch_size ``[]``; ``num_envs=N`` puts a leading ``[N]`` on all 
 ``ParallelEnv`` / ``SerialEnv`` batch too):
 
 - outputs: ``("observation", "image", <camera>)`` uint8 [3, H, W], ``("observation", "state")`` [8],
-  ``("observation", "health")`` [7] (the health in force), ``"language_instruction"``
+  ``("observation", "health")`` [7] (the health in force), ``("observation", "joint_pos")`` and
+  ``("observation", "joint_vel")`` [7] (the arm's joint angles in rad and velocities in rad/s,
+  J0..J6; LIBERO's ``robot0_joint_pos`` / ``_vel``), ``"language_instruction"``
   (NonTensorData), ``"success"`` [1], reward [1] (1.0 on success), done / terminated (success) /
   truncated (episode limit or physics blow-up) [1];
 - input: ``"action"`` [7] in [-1, 1] (eef delta position, eef delta axis-angle, gripper -1 open / +1 close);
@@ -153,6 +155,8 @@ class DegradedArmEnv(EnvBase):
                 ),
                 state=Unbounded((*batch, STATE_DIM), dtype=torch.float32),
                 health=Bounded(0.0, 1.0, (*batch, NUM_JOINTS), dtype=torch.float32),
+                joint_pos=Unbounded((*batch, NUM_JOINTS), dtype=torch.float32),
+                joint_vel=Unbounded((*batch, NUM_JOINTS), dtype=torch.float32),
                 shape=batch,
             ),
             language_instruction=NonTensor(shape=batch, example_data=self.sims[0].instruction_of(0)),
@@ -248,6 +252,10 @@ class DegradedArmEnv(EnvBase):
         value = value.detach().cpu().numpy()
         return value.reshape(len(self.sims), *value.shape[len(self.batch_size) :])
 
+    def _joint_column(self, field: str) -> torch.Tensor:
+        """[num_sims, 7] float32 of the arm's joints in ``data.qpos`` or ``data.qvel`` (first in both, every backend)."""
+        return torch.from_numpy(np.stack([getattr(sim.data, field)[:NUM_JOINTS] for sim in self.sims]).astype(np.float32))
+
     def _observation(self, success: np.ndarray, rendering: np.ndarray) -> TensorDict:
         """The outputs of every env; ``rendering[i]`` renders env i's cameras, else its last frames are repeated."""
         unbatch = (lambda x: x[0]) if not self.batch_size else (lambda x: x)
@@ -262,6 +270,8 @@ class DegradedArmEnv(EnvBase):
                 "observation": {
                     "state": unbatch(torch.from_numpy(np.stack([sim.state() for sim in self.sims]))),
                     "health": unbatch(health),
+                    "joint_pos": unbatch(self._joint_column("qpos")),
+                    "joint_vel": unbatch(self._joint_column("qvel")),
                 },
                 INSTRUCTION_KEY: instruction,
                 "success": unbatch(torch.from_numpy(success).unsqueeze(-1)),

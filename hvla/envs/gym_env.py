@@ -40,6 +40,8 @@ class DegradedArmGymEnv(gym.Env):
                 **{camera: image for camera in cameras},
                 "state": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32),
                 "health": gym.spaces.Box(0.0, 1.0, (NUM_JOINTS,), dtype=np.float32),
+                "joint_pos": gym.spaces.Box(-np.inf, np.inf, (NUM_JOINTS,), dtype=np.float32),
+                "joint_vel": gym.spaces.Box(-np.inf, np.inf, (NUM_JOINTS,), dtype=np.float32),
             }
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
@@ -47,7 +49,14 @@ class DegradedArmGymEnv(gym.Env):
 
     def _observation(self) -> dict[str, np.ndarray]:
         images = {camera: image.transpose(1, 2, 0) for camera, image in self.sim.images().items()}
-        return {**images, "state": self.sim.state(), "health": self.sim.health.astype(np.float32)}
+        data = self.sim.data
+        return {
+            **images,
+            "state": self.sim.state(),
+            "health": self.sim.health.astype(np.float32),
+            "joint_pos": data.qpos[:NUM_JOINTS].astype(np.float32),
+            "joint_vel": data.qvel[:NUM_JOINTS].astype(np.float32),
+        }
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
