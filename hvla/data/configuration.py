@@ -1,5 +1,8 @@
-"""Configuration of episode recording."""
+"""Configuration of episode recording, and the video decoder hvla asks LeRobot for."""
 
+import functools
+import importlib
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +27,10 @@ class RecordingConfig:
     use_videos: bool = True
     #: Discard episodes whose steps never report ``("next", "success")``.
     keep_only_successful: bool = False
+    #: Episodes per commit: a killed recording loses at most the episodes since the last one
+    #: (its log forgets them too, so a re-run plays them again). Each commit finalizes the dataset
+    #: and starts new data and video files (see ``hvla.data.commits``).
+    commit_every: int = 10
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -32,3 +39,18 @@ class RecordingConfig:
             raise ValueError(f"fps must be positive, got {self.fps}")
         if len(self.image_size) != 2 or min(self.image_size) <= 0:
             raise ValueError(f"image_size must be (height, width) > 0, got {self.image_size}")
+        if self.commit_every < 1:
+            raise ValueError(f"commit_every must be >= 1 episode, got {self.commit_every}")
+
+
+@functools.cache
+def video_backend() -> str:
+    """LeRobot's video decoder: torchcodec when it loads, else PyAV, said in one line instead of a traceback."""
+    try:
+        importlib.import_module("torchcodec")
+        return "torchcodec"
+    except (ImportError, OSError, RuntimeError):
+        logging.getLogger(__name__).warning(
+            "torchcodec cannot load FFmpeg's shared libraries (Debian: apt-get install ffmpeg); decoding videos with PyAV"
+        )
+        return "pyav"

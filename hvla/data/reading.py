@@ -10,13 +10,13 @@ import pyarrow as pa
 import pyarrow.dataset as pa_ds
 from lerobot.datasets import LeRobotDataset, video_utils
 from lerobot.datasets.io_utils import load_info, load_tasks
-from lerobot.datasets.utils import INFO_PATH
 import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
 from tensordict import NonTensorStack, TensorDict
 from torch.utils.data import DataLoader
 
-from hvla.data.configuration import DEFAULT_REPO_ID
+from hvla.data.commits import check_finalized, recover
+from hvla.data.configuration import DEFAULT_REPO_ID, video_backend
 from hvla.data.features import (
     ACTION_EXECUTED,
     CAMERA_FEATURES,
@@ -68,6 +68,7 @@ def open_training_dataset(
             f"{root} holds DAgger episodes recorded before hvla stored which frames the policy drove ({ACTION_EXECUTED}); "
             "their chunk targets would repeat the expert's corrections: move the dataset away to record it again"
         )
+    dataset_kwargs.setdefault("video_backend", video_backend())
     return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, **dataset_kwargs)
 
 
@@ -81,6 +82,10 @@ class TrainingDataset(LeRobotDataset):
     (the expert's action at that state, DAgger's label) is always a target. Datasets recorded
     before ``action_executed`` existed keep every step.
     """
+
+    def _download(self, *args: Any, **kwargs: Any) -> None:
+        """Never the hub: LeRobot downloads when the local files do not load."""
+        raise FileNotFoundError(f"the dataset at {self.root} does not load from its local files; nothing is downloaded")
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         item = super().__getitem__(index)
@@ -154,10 +159,12 @@ def read_frame_table(root: str | Path, columns: list[str]) -> pa.Table:
 
 
 def _dataset_root(root: str | Path) -> Path:
-    """``root`` if it holds a LeRobot dataset, else a FileNotFoundError (not LeRobot's hub fallback)."""
+    """``root`` once it holds a complete local dataset: what a killed recording left after its last
+    commit is rolled back first (``hvla.data.commits``); otherwise an error naming the root and
+    what to do, never LeRobot's hub fallback."""
     root = Path(root)
-    if not (root / INFO_PATH).is_file():
-        raise FileNotFoundError(f"no LeRobot dataset at {root} (missing {INFO_PATH})")
+    recover(root)
+    check_finalized(root)
     return root
 
 
