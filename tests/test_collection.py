@@ -11,8 +11,8 @@ from torchrl.envs import TransformedEnv
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
 from hvla.data.features import ACTION_EXECUTED, EXECUTED_ACTION_KEY, SOURCE_KEY
+from hvla.data.commits import LOG_NAME
 from hvla.data.collection import (
-    LOG_NAME,
     EpisodeSpec,
     collect,
     completed_specs,

@@ -2,17 +2,21 @@
 and teleoperation (:mod:`hvla.agents.teleop`, with the ``teleop`` extra)."""
 
 from hvla.agents.episodes import (
+    EpisodeJob,
+    EpisodeRunnerFactory,
     EpisodeStart,
     ExpertEpisodes,
     ExpertLabelledEpisodes,
     PolicyEpisodes,
     PolicyFirstEpisodes,
     play,
-    run_parallel,
+    play_job,
 )
 from hvla.agents.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
 
 __all__ = [
+    "EpisodeJob",
+    "EpisodeRunnerFactory",
     "EpisodeStart",
     "ExpertConfig",
     "ExpertEpisodes",
@@ -23,5 +27,5 @@ __all__ = [
     "ScriptedExpert",
     "expert_version",
     "play",
-    "run_parallel",
+    "play_job",
 ]

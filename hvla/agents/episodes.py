@@ -1,17 +1,16 @@
-"""Play episodes of the degraded arm with the scripted expert or a policy checkpoint, in parallel.
+"""Play episodes of the degraded arm with the scripted expert or a policy checkpoint.
 
-The runners are picklable recipes: calling one (inside a worker process) builds its env and agent
-once and returns a function ``start -> [T] rollout`` that plays the episode ``start`` describes
-(task, init state, health) until success or the episode limit. :func:`run_parallel` maps such a
-function over episode starts in worker processes (evaluation grids: ``hvla.evaluation``).
+The runner factories are picklable recipes: calling one (inside a worker process) builds its env
+and agent and returns a function ``start -> [T] rollout`` that plays the episode ``start``
+describes (task, init state, health) until success or the episode limit. :func:`play_job` is
+what an executor (``hvla.evaluation.executors``) ships to its workers: it plays one
+:class:`EpisodeJob` with the runner its factory built in that process, built once per process.
 """
 
-import multiprocessing
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -195,30 +194,32 @@ class _LabelledDriver(TensorDictModuleBase):
         return tensordict
 
 
-# -- running many episodes -------------------------------------------------------------------
-_worker_run: Callable[[Any], Any] | None = None
+# -- running episodes in workers ------------------------------------------------------------
+#: Builds, inside a worker, the function that plays one episode and returns its [T] rollout.
+EpisodeRunnerFactory = Callable[[], Callable[[EpisodeStart], TensorDictBase]]
 
 
-def _init_worker(factory: Callable[[], Callable[[Any], Any]]) -> None:
-    global _worker_run
-    _worker_run = factory()
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode for a worker: ``start`` played by the runner ``factory`` builds."""
+
+    factory: EpisodeRunnerFactory
+    start: EpisodeStart
 
 
-def _run_in_worker(item: Any) -> Any:
-    return _worker_run(item)
+_built: tuple[EpisodeRunnerFactory, Callable[[EpisodeStart], TensorDictBase]] | None = None
 
 
-def run_parallel(items: Sequence[Any], factory: Callable[[], Callable[[Any], Any]], workers: int = 1) -> Iterator[tuple[Any, Any]]:
-    """Yield ``(item, factory()(item))`` in order, in ``workers`` spawned processes (in-process for 1)."""
-    if workers <= 1:
-        run = factory()
-        for item in items:
-            yield item, run(item)
-        return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(factory,)) as pool:
-        try:
-            yield from zip(items, pool.map(_run_in_worker, items))
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+def play_job(job: EpisodeJob) -> TensorDictBase:
+    """Play ``job`` in this process, reusing the runner of the previous job when its factory is equal."""
+    global _built
+    if _built is None or _built[0] != job.factory:
+        _built = None  # drop the old env before building the next
+        _built = (job.factory, job.factory())
+    return _built[1](job.start)
+
+
+def forget_built_runner() -> None:
+    """Drop this process's runner (and its env): an in-process collection calls it when done."""
+    global _built
+    _built = None

@@ -2,31 +2,32 @@
 
 A plan is a list of :class:`EpisodeSpec`: task, init state and health of each episode, fixed
 when the plan is built, so that a run is reproducible and can resume: every finished episode
-(saved or discarded) is appended to ``<root>/collection_log.jsonl``, and a re-run skips the
-specs found there. Episodes come from the scripted expert (health-aware by default) or from a
-policy checkpoint (source = policy), in worker processes that each own an env.
+(saved or discarded) is logged in ``<root>/collection_log.jsonl`` in the same commit as the
+episode itself (``hvla.data.commits``), and a re-run skips the specs the last commit logged.
+Episodes come from the scripted expert (health-aware by default) or from a policy checkpoint
+(source = policy), played through an executor (``hvla.evaluation.executors``: in-process, a
+local process pool, submitit or Ray) whose workers each build their env once.
 """
 
 import dataclasses
 import json
 import zlib
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from tensordict import TensorDictBase
 from tqdm import tqdm
 
+from hvla.agents.episodes import EpisodeJob, EpisodeRunnerFactory, forget_built_runner, play_job
+from hvla.data.commits import committed_log
 from hvla.data.configuration import RecordingConfig
 from hvla.data.features import HEALTHY, SEVERAL_JOINTS, SOURCE_KEY, EpisodeMetadata, Source
 from hvla.data.writer import EpisodeWriter
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS
+from hvla.evaluation.executors import Executor, make_executor, run_jobs
 from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
-from hvla.agents.episodes import run_parallel
-
-LOG_NAME = "collection_log.jsonl"
 
 
 @dataclass(frozen=True)
@@ -128,21 +129,11 @@ def random_plan(
     return specs
 
 
-#: Builds, inside a worker, the function that plays one episode and returns its [T] rollout.
-EpisodeRunnerFactory = Callable[[], Callable[[EpisodeSpec], TensorDictBase]]
-
-
 def completed_specs(root: Path) -> set[EpisodeSpec]:
-    """Specs already recorded (saved or discarded) in an earlier run."""
-    log = Path(root) / LOG_NAME
-    if not log.is_file():
-        return set()
-    done = set()
-    for line in log.read_text().splitlines():
-        if line.strip():
-            entry = json.loads(line)["spec"]
-            done.add(EpisodeSpec(**{**entry, "health": tuple(entry["health"])}))
-    return done
+    """Specs already recorded (saved or discarded) by the last commit of an earlier run."""
+    return {
+        EpisodeSpec(**{**entry["spec"], "health": tuple(entry["spec"]["health"])}) for entry in committed_log(Path(root))
+    }
 
 
 def collect(
@@ -151,28 +142,41 @@ def collect(
     factory: EpisodeRunnerFactory,
     source: Source,
     workers: int = 1,
+    executor: Executor | None = None,
 ) -> dict[str, int]:
-    """Play and record every spec not yet in the log; returns counts of saved / discarded / skipped / successful.
+    """Play and record every spec not yet logged; returns counts of saved / discarded / skipped / successful.
 
-    Episodes are recorded as ``source`` unless their rollout carries its own at ``SOURCE_KEY``
+    Episodes run on ``executor`` (default: in this process for one worker, else a pool of
+    ``workers`` processes) and are recorded in plan order. They are recorded as ``source``
+    unless their rollout carries its own at ``SOURCE_KEY``
     (``hvla.agents.episodes.PolicyFirstEpisodes`` mixes policy and expert episodes).
     """
     done = completed_specs(writer.config.root)
     todo = [spec for spec in specs if spec not in done]
     counts = {"saved": 0, "discarded": 0, "skipped": len(specs) - len(todo), "successful": 0}
-    log = writer.config.root / LOG_NAME
+    if not todo:
+        return counts
+    own_executor = executor is None
+    if own_executor:
+        executor = make_executor("inline" if workers <= 1 else "process", workers, writer.config.root)
     progress = tqdm(total=len(todo), desc="collecting", unit="episode")
-    for spec, rollout in run_parallel(todo, factory, workers):
-        episode_source = Source(int(rollout[SOURCE_KEY][0])) if SOURCE_KEY in rollout.keys() else source
-        index = writer.add_episode(rollout, spec.metadata(episode_source))
-        success = bool(rollout["next", "success"].any())
-        counts["saved" if index is not None else "discarded"] += 1
-        counts["successful"] += success
-        with open(log, "a") as handle:
-            handle.write(json.dumps({"spec": asdict(spec), "episode": index, "success": success}) + "\n")
-        progress.update()
-        progress.set_postfix(success=f"{counts['successful'] / (counts['saved'] + counts['discarded']):.0%}")
-    progress.close()
+    finished = False
+    try:
+        for job, rollout in run_jobs(executor, play_job, (EpisodeJob(factory, spec) for spec in todo), ordered=True):
+            spec = job.start
+            episode_source = Source(int(rollout[SOURCE_KEY][0])) if SOURCE_KEY in rollout.keys() else source
+            success = bool(rollout["next", "success"].any())
+            index = writer.add_episode(rollout, spec.metadata(episode_source), {"spec": asdict(spec), "success": success})
+            counts["saved" if index is not None else "discarded"] += 1
+            counts["successful"] += success
+            progress.update()
+            progress.set_postfix(success=f"{counts['successful'] / (counts['saved'] + counts['discarded']):.0%}")
+        finished = True
+    finally:
+        progress.close()
+        if own_executor:
+            executor.close(cancel=not finished)
+        forget_built_runner()
     return counts
 
 
@@ -183,11 +187,13 @@ def ensure_dataset(
     source: Source = Source.SCRIPTED,
     keep_only_successful: bool = True,
     workers: int = 1,
+    executor: Executor | None = None,
 ) -> Path:
     """The dataset at ``root`` with every spec recorded: collects what is missing (a no-op when complete:
-    a complete dataset of an older hvla's features is read, not reopened for writing)."""
+    a complete dataset of an older hvla's features is read, not reopened for writing). An interrupted
+    collection resumes from its last commit."""
     if set(specs) <= completed_specs(root):
         return Path(root)
     with EpisodeWriter(RecordingConfig(root=Path(root), keep_only_successful=keep_only_successful)) as writer:
-        collect(specs, writer, factory, source, workers)
+        collect(specs, writer, factory, source, workers, executor)
     return Path(root)

@@ -1,14 +1,17 @@
-"""Where evaluation jobs run: in-process, a local process pool, submitit (Slurm or local) or Ray.
+"""Where episode jobs run: in-process, a local process pool, submitit (Slurm or local) or Ray.
 
 Every executor turns ``submit(fn, job)`` into a ``concurrent.futures.Future``; :func:`run_jobs`
-keeps ``executor.slots`` jobs in flight and yields results as they finish, so the caller records
-each job as soon as it is done (and a re-run resumes from there). The function and its job are
-picklable (:func:`hvla.evaluation.runner.run_job`, an :class:`~hvla.evaluation.runner.EvalJob`),
-and each worker builds its own env and policy: the scripted expert reads its env's simulation,
-so it must run in the worker's process.
+keeps ``executor.slots`` jobs in flight and yields results as they finish (or in submission
+order), so the caller records each job as soon as it is done (and a re-run resumes from there).
+The function and its job are picklable (evaluation: :func:`hvla.evaluation.runner.run_job` of an
+:class:`~hvla.evaluation.runner.EvalJob`; data collection: :func:`hvla.agents.episodes.play_job`
+of an :class:`~hvla.agents.episodes.EpisodeJob`), and each worker builds its own env and policy,
+once per process: the scripted expert reads its env's simulation, so it must run in the
+worker's process.
 
 - ``inline``: in this process, one job at a time (debugging, tests).
-- ``process`` (default): ``workers`` spawned processes on this machine. A process pool beats a
+- ``process`` (default): ``workers`` spawned processes on this machine, which exit when this
+  process dies (even by SIGKILL), so no worker is left blocked on its job pipe. A process pool beats a
   ``ParallelEnv`` feeding one batched policy here: with 2 x 128 px cameras a 2-worker
   ``ParallelEnv`` steps no faster than one env (``benchmarks/env_throughput.py``), while
   independent workers share no images and scale with cores.
@@ -27,9 +30,12 @@ fixed episodes rather than a collector's stream of frames, because every grid ce
 exactly its own init states and seeds.
 """
 
+import collections
 import concurrent.futures
 import importlib.util
 import multiprocessing
+import os
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -62,17 +68,38 @@ class InlineExecutor(Executor):
 
 
 class ProcessExecutor(Executor):
-    """A pool of ``workers`` spawned processes (spawn: no inherited MuJoCo or EGL state)."""
+    """A pool of ``workers`` spawned processes (spawn: no inherited MuJoCo or EGL state) that
+    exit with this process."""
 
     def __init__(self, workers: int) -> None:
         self.slots = 2 * workers  # one queued behind each running job keeps the workers busy
-        self.pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        self.pool = concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent
+        )
 
     def submit(self, fn: Callable[[Any], Any], job: Any) -> concurrent.futures.Future:
         return self.pool.submit(fn, job)
 
     def close(self, cancel: bool = False) -> None:
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+
+
+def exit_with_parent() -> None:
+    """In a spawned worker: exit as soon as the parent process dies, however it died.
+
+    A daemon thread blocks on the parent's sentinel (a pipe the OS closes when the parent exits),
+    so it costs nothing while the parent lives and cannot miss its death. ``prctl(PR_SET_PDEATHSIG)``
+    would be Linux-only and fires when the parent's *thread* that started the worker exits.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        raise RuntimeError("exit_with_parent runs in a worker started by multiprocessing")
+
+    def wait_then_exit() -> None:
+        parent.join()
+        os._exit(1)
+
+    threading.Thread(target=wait_then_exit, name="exit-with-parent", daemon=True).start()
 
 
 class SubmititExecutor(Executor):
@@ -158,21 +185,31 @@ def make_executor(
     return RayExecutor(workers, ray_address)
 
 
-def run_jobs(executor: Executor, fn: Callable[[Any], Any], jobs: Iterable[Any]) -> Iterator[tuple[Any, Any]]:
-    """Yield ``(job, fn(job))`` as jobs finish, ``executor.slots`` in flight; a job's error is raised here."""
+def run_jobs(
+    executor: Executor, fn: Callable[[Any], Any], jobs: Iterable[Any], ordered: bool = False
+) -> Iterator[tuple[Any, Any]]:
+    """Yield ``(job, fn(job))`` as jobs finish (in the order of ``jobs`` if ``ordered``),
+    ``executor.slots`` in flight; a job's error is raised here."""
     pending = iter(jobs)
     in_flight: dict[concurrent.futures.Future, Any] = {}
+    order: collections.deque[concurrent.futures.Future] = collections.deque()
 
     def refill() -> None:
         while len(in_flight) < executor.slots:
             job = next(pending, None)
             if job is None:
                 return
-            in_flight[executor.submit(fn, job)] = job
+            future = executor.submit(fn, job)
+            in_flight[future] = job
+            if ordered:
+                order.append(future)
 
     refill()
     while in_flight:
-        finished, _ = concurrent.futures.wait(in_flight, return_when=concurrent.futures.FIRST_COMPLETED)
+        if ordered:
+            finished = [order.popleft()]
+        else:
+            finished, _ = concurrent.futures.wait(in_flight, return_when=concurrent.futures.FIRST_COMPLETED)
         for future in finished:
             job = in_flight.pop(future)
             yield job, future.result()
