@@ -111,7 +111,7 @@ def test_rehearsal_keeps_the_preferred_grasp_and_leaves_the_simulation_as_it_was
     np.testing.assert_array_equal(sim.data.qpos, before[0])
     np.testing.assert_array_equal(sim.data.qvel, before[1])
     assert sim.data.time == before[2]
-    assert expert.plan == expert._candidates()[0]
+    assert expert.plan == expert.planner.candidates()[0]
     checks_only = ScriptedExpert(sim, ExpertConfig(rehearse_preferred_plan=False))
     checks_only.reset()
     assert checks_only.plan.rim_angle != expert.plan.rim_angle and checks_only.plan.tilt == pytest.approx(np.deg2rad(45))

@@ -1,18 +1,9 @@
 """A scripted pick-and-place expert with privileged state, health-aware or health-blind.
 
-It emits the same 7-D eef-delta actions a policy would, by proportional control towards a
-sequence of Cartesian waypoints: above the grasp point, the grasp (close), a lift, above the
-plate, the release (open), a retreat.
-
-The health-aware expert plans with the degraded arm: for each candidate plan (grasp point on
-the rim, gripper tilt, lift height) it solves inverse kinematics for every waypoint inside the
-*shrunk* joint ranges, checks that every weak joint can hold those postures against gravity,
-and takes the first plan that passes; it then follows the joint-space path
-between the IK solutions (through intermediate Cartesian waypoints), so the arm never asks a
-degraded joint for what it cannot do. When the checks reject the nominal (first) plan, it
-rehearses that plan in the simulation first and keeps it if it succeeds: the checks are
-conservative, and the nominal grasp is the one a policy already knows. The health-blind expert
-runs the nominal plan.
+It emits the same 7-D eef-delta actions a policy would, by proportional control towards the
+Cartesian waypoints its planner (:mod:`hvla.agents.planner`) chose for the episode: above the
+grasp point, the grasp (close), a lift, above the plate, the release (open), a retreat. The
+health-aware expert plans with the degraded arm; the health-blind one runs the nominal plan.
 """
 
 import dataclasses
@@ -20,44 +11,17 @@ import json
 import zlib
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
-
-from hvla.envs.controller import full_inertia
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
-from hvla.envs.arm_env import MAX_EPISODE_STEPS, DegradedArmEnv
-from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, ArmSim, Simulation, quat_to_axis_angle
+from hvla.agents.planner import GraspCandidate, Plan, Waypoint, WaypointPlanner, rotation_error
+from hvla.envs.arm_env import DegradedArmEnv
+from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, Simulation
 from hvla.health import NUM_JOINTS
 from hvla.keys import ACTION_KEY
-
-GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
-#: What a rehearsal saves and restores: everything the next physics step depends on.
-_SIM_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
-
-
-@dataclass(frozen=True)
-class Waypoint:
-    """A TCP goal pose, the gripper command while going there, and when to move on."""
-
-    position: np.ndarray
-    rotation: np.ndarray
-    gripper: float
-    tolerance: float = 0.01
-    max_steps: int = 40
-    hold_steps: int = 0
-
-
-@dataclass(frozen=True)
-class GraspCandidate:
-    """One way to do the task: where on the rim to grasp, how to tilt the hand, how high to carry."""
-
-    rim_angle: float
-    tilt: float
-    lift: float
 
 
 @dataclass
@@ -105,223 +69,48 @@ def expert_version(config: ExpertConfig | None = None) -> str:
     return f"{zlib.crc32(json.dumps(fields, sort_keys=True, default=float).encode()):08x}"
 
 
-def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    quat = np.zeros(4)
-    mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, quat)
-    return mat.reshape(3, 3)
-
-
-def _rotation_error(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """Rotation vector (world frame) taking ``current`` to ``goal``."""
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, (goal @ current.T).ravel())
-    return quat_to_axis_angle(quat)
-
-
 class ScriptedExpert:
-    """Drives a simulation (our suite's or LIBERO's) through one pick-and-place; call :meth:`reset` per episode."""
+    """Drives a simulation (our suite's or LIBERO's) through one pick-and-place; call :meth:`reset` per episode.
+
+    :meth:`reset` plans with a :class:`~hvla.agents.planner.WaypointPlanner` (which rehearses with
+    this expert), then :meth:`act` follows the plan's waypoints, one action per step.
+    """
 
     def __init__(self, sim: Simulation, config: ExpertConfig | None = None) -> None:
         self.sim = sim
         self.config = config or ExpertConfig()
-        self._scratch: mujoco.MjData | None = None
+        self.planner = WaypointPlanner(sim, self.config)
+        self._plan: Plan | None = None
         self._waypoints: list[Waypoint] = []
         self._index = 0
         self._steps_here = 0
         self._held = 0
         self._distances: list[float] = []
-        self.plan: GraspCandidate | None = None
-        self.plan_feasible = False
         self._rotation_gain = self.config.rotation_gain
 
-    # -- planning -----------------------------------------------------------------------------
+    @property
+    def plan(self) -> GraspCandidate | None:
+        """The candidate plan of this episode (None before the first :meth:`reset`)."""
+        return None if self._plan is None else self._plan.candidate
+
+    @property
+    def plan_feasible(self) -> bool:
+        """Whether the plan passed the planner's checks or its rehearsal."""
+        return self._plan is not None and self._plan.feasible
+
     def reset(self) -> None:
-        """Plan the episode from the current (just reset) simulation state."""
-        sim = self.sim
-        if sim.target_body is None:
-            raise ValueError(f"the scripted expert picks a bowl and places it on a plate; task {sim.task_id}'s goal is not one On(...)")
-        if self._scratch is None or self._scratch.model is not sim.model:  # LIBERO's hard reset rebuilds the model
-            self._scratch = mujoco.MjData(sim.model)
-        health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
-        ranges = sim.joint_ranges(health)
-        self._waypoints, self.plan, self.plan_feasible = [], None, False
+        """Plan the episode from the current (just reset) simulation state and start following it."""
+        health = self.sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         joints = list(self.config.rotation_gain_joints)
         self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
-        fallback: tuple[float, list[Waypoint], GraspCandidate] | None = None
-        for index, candidate in enumerate(self._candidates()):
-            waypoints = self._waypoints_for(candidate)
-            residual, postures = self._solve_path(waypoints, ranges, give_up=self.config.ik_tolerance)
-            if residual < self.config.ik_tolerance and self._holds_against_gravity(postures, health):
-                self._waypoints, self.plan, self.plan_feasible = self._follow_joint_path(waypoints, postures), candidate, True
-                break
-            if index == 0 and self.config.health_aware and self.config.rehearse_preferred_plan and self._rehearsal_succeeds(waypoints):
-                self._waypoints, self.plan, self.plan_feasible = waypoints, candidate, True
-                break
-            if fallback is None or residual < fallback[0]:
-                fallback = (residual, waypoints, candidate)
-            if not self.config.health_aware:
-                break
-        if self.plan is None:
-            _, self._waypoints, self.plan = fallback
-        self._follow(self._waypoints)
+        self._plan = self.planner.plan(rehearsal=self)
+        self.follow(self._plan.waypoints)
 
-    def _follow(self, waypoints: list[Waypoint]) -> None:
+    def follow(self, waypoints: list[Waypoint]) -> None:
         """Start acting towards the first of ``waypoints``."""
         self._waypoints = waypoints
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
 
-    def _rehearsal_succeeds(self, waypoints: list[Waypoint]) -> bool:
-        """Play ``waypoints`` from the current state for an episode's length; restore the state after."""
-        sim = self.sim
-        if not isinstance(sim, ArmSim):  # LIBERO's env keeps state outside MjData
-            return False
-        saved = np.empty(mujoco.mj_stateSize(sim.model, _SIM_STATE))
-        mujoco.mj_getState(sim.model, sim.data, saved, _SIM_STATE)
-        self._follow(waypoints)
-        try:
-            for _ in range(MAX_EPISODE_STEPS):
-                if not sim.step(self.act()):
-                    return False
-                if sim.success():
-                    return True
-            return False
-        finally:
-            mujoco.mj_setState(sim.model, sim.data, saved, _SIM_STATE)
-            mujoco.mj_forward(sim.model, sim.data)
-
-    def _candidates(self) -> list[GraspCandidate]:
-        c = self.config
-        return [GraspCandidate(a, t, h) for a in c.rim_angles for t in c.tilts for h in c.lifts]
-
-    def _waypoints_for(self, candidate: GraspCandidate) -> list[Waypoint]:
-        data = self.sim.data
-        bowl = data.xpos[self.sim.target_body].copy()
-        plate = data.xpos[self.sim.plate_body].copy()
-        home = data.site_xmat[self.sim.tcp_site].reshape(3, 3).copy()
-        radial = np.array([np.cos(candidate.rim_angle), np.sin(candidate.rim_angle), 0.0])
-        # Turn the hand about the vertical so that the fingers close across the rim (radially),
-        # by the smaller of the two turns that do it.
-        finger_axis = home[:, self.sim.finger_axis]
-        yaw = np.arctan2(radial[1], radial[0]) - np.arctan2(finger_axis[1], finger_axis[0])
-        yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
-        grasp_rotation = _rotation_about(np.array([0, 0, 1.0]), yaw) @ home
-        tangent = np.cross([0, 0, 1.0], radial)
-        grasp_rotation = _rotation_about(tangent, candidate.tilt) @ grasp_rotation
-
-        geometry = self.sim.grasp
-        grasp = bowl + radial * (geometry.bowl_rim_radius - 0.004)
-        grasp[2] = bowl[2] + geometry.bowl_height - 0.012
-        offset = grasp - bowl
-        release = plate + offset
-        release[2] = plate[2] + geometry.plate_height + 0.02 + offset[2]
-        up = np.array([0.0, 0.0, 1.0])
-        carry = max(bowl[2] + candidate.lift, grasp[2] + 0.06)
-        above_grasp = grasp + up * 0.08
-        return [
-            Waypoint(above_grasp, grasp_rotation, GRIPPER_OPEN, 0.01, 60),
-            Waypoint(grasp, grasp_rotation, GRIPPER_OPEN, 0.004, 30),
-            Waypoint(grasp, grasp_rotation, GRIPPER_CLOSE, 1.0, 10, hold_steps=8),
-            Waypoint(np.r_[grasp[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.015, 40),
-            Waypoint(np.r_[release[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.012, 60),
-            Waypoint(release, grasp_rotation, GRIPPER_CLOSE, 0.008, 30),
-            Waypoint(release, grasp_rotation, GRIPPER_OPEN, 1.0, 8, hold_steps=6),
-            Waypoint(release + up * 0.08, grasp_rotation, GRIPPER_OPEN, 0.02, 20),
-        ]
-
-    def _solve_path(
-        self, waypoints: list[Waypoint], ranges: np.ndarray, give_up: float
-    ) -> tuple[float, list[np.ndarray]]:
-        """IK for each waypoint in turn (each seeded with the last): the worst pose residual and the postures.
-
-        Stops at the first waypoint whose residual exceeds ``give_up``: that plan is out anyway.
-        """
-        q = self.sim.data.qpos[:NUM_JOINTS].copy()
-        postures, worst = [], 0.0
-        for waypoint in waypoints:
-            q, residual = self._inverse_kinematics(waypoint.position, waypoint.rotation, q, ranges)
-            postures.append(q)
-            worst = max(worst, residual)
-            if worst > give_up:
-                break
-        return worst, postures
-
-    def _inverse_kinematics(
-        self, position: np.ndarray, rotation: np.ndarray, q: np.ndarray, ranges: np.ndarray, iterations: int = 80
-    ) -> tuple[np.ndarray, float]:
-        """Damped least squares on the TCP pose, projected onto the joint ranges."""
-        model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
-        data.qpos[:] = self.sim.data.qpos
-        jac = np.zeros((6, model.nv))
-        q = np.clip(q.copy(), ranges[:, 0], ranges[:, 1])
-        residual = np.inf
-        for _ in range(iterations):
-            data.qpos[:NUM_JOINTS] = q
-            mujoco.mj_kinematics(model, data)
-            mujoco.mj_comPos(model, data)  # the Jacobian reads cdof
-            error = np.concatenate(
-                [position - data.site_xpos[site], 0.3 * _rotation_error(rotation, data.site_xmat[site].reshape(3, 3))]
-            )
-            previous, residual = residual, float(np.linalg.norm(error))
-            if residual < 1e-4 or residual > 0.98 * previous:  # converged, or stuck against the limits
-                break
-            mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
-            j = jac[:, :NUM_JOINTS] * np.r_[np.ones(3), 0.3 * np.ones(3)][:, None]
-            step = j.T @ np.linalg.solve(j @ j.T + 1e-4 * np.eye(6), error)
-            q = np.clip(q + step, ranges[:, 0], ranges[:, 1])
-        return q, residual
-
-    def _holds_against_gravity(self, postures: list[np.ndarray], health: np.ndarray) -> bool:
-        """Every posture can be held by the degraded motors under the (health-blind) controller.
-
-        A motor at health h delivers h times the commanded torque, so of the gravity torque g the
-        controller compensates only h g; the sag (1 - h) g must be made up by the controller's
-        corrective term, itself scaled by h. That term is at most about kp (J^T Lambda) e_max with
-        the largest pose error a single action can ask for (0.05 m, 0.5 rad). The command also
-        saturates at the motor limit: g / h must stay below it.
-        """
-        model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
-        weak = health < 1.0
-        if not weak.any():
-            return True
-        largest_error = np.r_[POSITION_SCALE * np.ones(3), ROTATION_SCALE * np.ones(3)]
-        jac, mass = np.zeros((6, model.nv)), np.zeros((model.nv, model.nv))
-        data.qvel[:] = 0
-        for q in postures:
-            data.qpos[:NUM_JOINTS] = q
-            mujoco.mj_forward(model, data)
-            gravity = np.abs(data.qfrc_bias[:NUM_JOINTS])
-            mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
-            full_inertia(model, data, mass)
-            j = jac[:, :NUM_JOINTS]
-            task_inertia = np.linalg.inv(j @ np.linalg.solve(mass[:NUM_JOINTS, :NUM_JOINTS], j.T) + 1e-6 * np.eye(6))
-            corrective = self.sim.osc_kp * np.abs(j.T @ task_inertia) @ largest_error
-            sag = (1.0 - health) * gravity
-            if np.any(sag[weak] > self.config.torque_margin * health[weak] * corrective[weak]):
-                return False
-            if np.any(gravity > health * self.sim.torque_limits):
-                return False
-        return True
-
-    def _follow_joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[Waypoint]:
-        """Insert the Cartesian poses of joint-space interpolation between consecutive IK solutions."""
-        model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
-        path: list[Waypoint] = []
-        previous = self.sim.data.qpos[:NUM_JOINTS].copy()
-        for waypoint, q in zip(waypoints, postures, strict=True):
-            if np.linalg.norm(waypoint.position - (path[-1].position if path else waypoint.position)) > 0.05:
-                for fraction in np.linspace(0, 1, self.config.joint_path_points + 2)[1:-1]:
-                    data.qpos[:NUM_JOINTS] = previous + fraction * (q - previous)
-                    mujoco.mj_kinematics(model, data)
-                    path.append(
-                        Waypoint(data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy(), waypoint.gripper, 0.03, 15)
-                    )
-            path.append(waypoint)
-            previous = q
-        return path
-
-    # -- acting -------------------------------------------------------------------------------
     @property
     def done(self) -> bool:
         return self._index >= len(self._waypoints)
@@ -336,7 +125,7 @@ class ScriptedExpert:
         error = waypoint.position - data.site_xpos[site]
         action = np.zeros(7)
         action[:3] = np.clip(self.config.position_gain * error / POSITION_SCALE, -1, 1)
-        rotation = _rotation_error(waypoint.rotation, data.site_xmat[site].reshape(3, 3))
+        rotation = rotation_error(waypoint.rotation, data.site_xmat[site].reshape(3, 3))
         action[3:6] = np.clip(self._rotation_gain * rotation / ROTATION_SCALE, -1, 1)
         action[6] = waypoint.gripper
         if not self.done:
