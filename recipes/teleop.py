@@ -7,10 +7,6 @@ The key map is printed on start and shown in the window; ``hvla.agents.teleop`` 
 Needs a display and the ``teleop`` extra (``pip install -e ".[teleop]"``).
 """
 
-import os
-
-os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder logs errors only, so the session's notices stay readable
-
 import datasets
 
 from hvla.agents.teleop import main

@@ -2,6 +2,9 @@
 
 import json
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 os.environ["HF_HUB_OFFLINE"] = "1"  # before huggingface_hub is imported: nothing may reach the hub
 
@@ -399,3 +402,28 @@ def test_dataloader_workers_read_what_the_parent_reads(recorded):
     batches = list(loader)
     torch.testing.assert_close(torch.cat([batch["action"] for batch in batches]), expected)
     assert batches[0]["observation.images.wrist"].shape == (5, 3, SIZE, SIZE)
+
+
+def test_an_unfinished_dataset_is_an_error_naming_it_not_a_hub_download(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no LeRobot dataset at .*missing"):
+        open_training_dataset(tmp_path / "nothing")
+    root = tmp_path / "dataset"
+    record(root, [make_rollout(8, seed=0)])
+    for name in ("hvla_commit.json", "meta/episodes/chunk-000/file-000.parquet"):
+        (root / name).unlink()  # as an older hvla killed before finalize left it
+    with pytest.raises(ValueError, match=f"dataset at {root} was never finalized.*move the folder away"):
+        open_training_dataset(root)
+    with pytest.raises(ValueError, match="never finalized"):
+        EpisodeWriter(RecordingConfig(root, image_size=(SIZE, SIZE)))
+
+
+def test_a_writer_refuses_a_dataset_another_live_writer_records(tmp_path):
+    root = tmp_path / "dataset"
+    with EpisodeWriter(RecordingConfig(root, image_size=(SIZE, SIZE))) as writer:
+        writer.add_episode(make_rollout(8, seed=0), TELEOP_J3)
+        other = subprocess.run(
+            [sys.executable, "-c", f"from hvla.data import *; EpisodeWriter(RecordingConfig({str(root)!r}, image_size=({SIZE}, {SIZE})))"],
+            capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
+        )  # fmt: skip
+    assert other.returncode != 0 and "another process is recording into" in other.stderr
+    assert open_training_dataset(root).num_episodes == 1

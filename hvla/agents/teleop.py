@@ -316,7 +316,8 @@ def run_teleop(
     print(key_map_text(), flush=True)
     env = DegradedArmEnv(config.task_id, image_size=config.image_size)
     rate = control_rate_hz(env.sim)
-    recording = RecordingConfig(config.root, fps=rate, image_size=(config.image_size, config.image_size))
+    # Every saved episode is committed at once: a person's demonstration is not played again.
+    recording = RecordingConfig(config.root, fps=rate, image_size=(config.image_size, config.image_size), commit_every=1)
     window = None
     try:
         with EpisodeWriter(recording) as writer:
