@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
 
 import datasets
 import torch
