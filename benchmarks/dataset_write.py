@@ -45,6 +45,8 @@ def synthetic_rollout(length: int, size: int, seed: int) -> TensorDict:
             ("observation", "image", "wrist"): images.flip(-1).contiguous(),
             ("observation", "state"): torch.randn(length, 8, generator=generator),
             ("observation", "health"): torch.ones(length, 7),
+            ("observation", "joint_pos"): torch.randn(length, 7, generator=generator),
+            ("observation", "joint_vel"): torch.randn(length, 7, generator=generator),
             "action": torch.rand(length, 7, generator=generator) * 2 - 1,
             ("next", "success"): torch.ones(length, 1, dtype=torch.bool),
             ("next", "done"): torch.zeros(length, 1, dtype=torch.bool),

@@ -50,6 +50,8 @@ def synthetic_rollout(spec) -> TensorDictBase:
             ("observation", "image", "wrist"): images.flip(-1).contiguous(),
             ("observation", "state"): torch.randn(LENGTH, 8, generator=generator),
             ("observation", "health"): torch.tensor(spec.health, dtype=torch.float32).expand(LENGTH, 7).clone(),
+            ("observation", "joint_pos"): torch.randn(LENGTH, 7, generator=generator),
+            ("observation", "joint_vel"): torch.randn(LENGTH, 7, generator=generator),
             "action": torch.rand(LENGTH, 7, generator=generator) * 2 - 1,
             ("next", "success"): torch.ones(LENGTH, 1, dtype=torch.bool),
             ("next", "done"): torch.zeros(LENGTH, 1, dtype=torch.bool),

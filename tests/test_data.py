@@ -50,6 +50,8 @@ def make_rollout(length: int, seed: int, success: bool = True, offset: float = 0
             ("observation", "image", "wrist"): images.flip(-1).to(torch.uint8),
             ("observation", "state"): torch.randn(length, 8, generator=generator) + offset,
             ("observation", "health"): health,
+            ("observation", "joint_pos"): torch.randn(length, 7, generator=generator),
+            ("observation", "joint_vel"): torch.randn(length, 7, generator=generator),
             "action": torch.rand(length, 7, generator=generator) * 2 - 1,
             ("next", "success"): torch.zeros(length, 1, dtype=torch.bool),
             ("next", "done"): torch.zeros(length, 1, dtype=torch.bool),
@@ -93,6 +95,8 @@ def test_action_chunks_are_padded_at_true_episode_ends(recorded):
             )
             torch.testing.assert_close(item["observation.state"], rollout["observation", "state"][step])
             torch.testing.assert_close(item["observation.health"], rollout["observation", "health"][step])
+            torch.testing.assert_close(item["observation.joint_pos"], rollout["observation", "joint_pos"][step])
+            torch.testing.assert_close(item["observation.joint_vel"], rollout["observation", "joint_vel"][step])
             image = item["observation.images.agentview"]
             assert image.shape == (3, SIZE, SIZE) and image.dtype == torch.float32
             original = rollout["observation", "image", "agentview"][step] / 255

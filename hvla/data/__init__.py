@@ -2,7 +2,8 @@
 
 Features of a recorded frame (cameras are stored (H, W, 3), read back as float CHW in [0, 1]):
 ``observation.images.agentview``, ``observation.images.wrist`` (video, or PNG images),
-``observation.state`` (8), ``observation.health`` (7), ``action`` (7), the task string, and
+``observation.state`` (8), ``observation.health`` (7), ``observation.joint_pos`` and
+``observation.joint_vel`` (7, the arm's joint angles and velocities), ``action`` (7), the task string, and
 per-frame constant episode metadata: ``meta.task_id``, ``meta.init_state_id``,
 ``meta.init_health`` (7, health at the first step), ``meta.degraded_joint`` (0..6,
 ``HEALTHY`` = -1, ``SEVERAL_JOINTS`` = -2), ``meta.weakness``, ``meta.source`` (``Source``:
@@ -19,6 +20,8 @@ from hvla.data.features import (
     CAMERA_FEATURES,
     HEALTHY,
     OBS_HEALTH,
+    OBS_JOINT_POS,
+    OBS_JOINT_VEL,
     SEVERAL_JOINTS,
     EpisodeMetadata,
     Source,
@@ -46,6 +49,8 @@ __all__ = [
     "DEFAULT_REPO_ID",
     "HEALTHY",
     "OBS_HEALTH",
+    "OBS_JOINT_POS",
+    "OBS_JOINT_VEL",
     "POLICY_FEATURES",
     "QUANTILE_FEATURES",
     "SEVERAL_JOINTS",

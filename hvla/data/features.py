@@ -23,12 +23,16 @@ from hvla.keys import (
     CAMERAS,
     HEALTH_KEY,
     INSTRUCTION_KEY,
+    JOINT_POS_KEY,
+    JOINT_VEL_KEY,
     STATE_DIM,
     STATE_KEY,
     image_key,
 )
 
 OBS_HEALTH = "observation.health"
+OBS_JOINT_POS = "observation.joint_pos"
+OBS_JOINT_VEL = "observation.joint_vel"
 #: LeRobot feature name of each camera, in ``CAMERAS`` order.
 CAMERA_FEATURES: dict[str, str] = {camera: f"{OBS_IMAGES}.{camera}" for camera in CAMERAS}
 #: Where each recorded LeRobot feature comes from in a step TensorDict.
@@ -36,6 +40,8 @@ STEP_KEYS: dict[str, NestedKey] = {
     **{CAMERA_FEATURES[camera]: image_key(camera) for camera in CAMERAS},
     OBS_STATE: STATE_KEY,
     OBS_HEALTH: HEALTH_KEY,
+    OBS_JOINT_POS: JOINT_POS_KEY,
+    OBS_JOINT_VEL: JOINT_VEL_KEY,
     ACTION: ACTION_KEY,
 }
 SUCCESS_KEY: NestedKey = ("next", "success")
@@ -122,6 +128,8 @@ def dataset_features(image_size: tuple[int, int], use_videos: bool) -> dict[str,
         **{name: dict(camera) for name in CAMERA_FEATURES.values()},
         OBS_STATE: vector("float32", STATE_DIM),
         OBS_HEALTH: vector("float32", NUM_JOINTS),
+        OBS_JOINT_POS: vector("float32", NUM_JOINTS),
+        OBS_JOINT_VEL: vector("float32", NUM_JOINTS),
         ACTION: vector("float32", ACTION_DIM),
         META_TASK_ID: vector("int64"),
         META_INIT_STATE_ID: vector("int64"),
