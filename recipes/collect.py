@@ -2,7 +2,7 @@
 
     python recipes/collect.py                                  # the paper's plan with the expert
     python recipes/collect.py --plan grid --episodes_per_cell 20 --recording.root outputs/data/grid
-    python recipes/collect.py --plan random --episodes 2000 --max_joints 3
+    python recipes/collect.py --plan random --episodes 2000 --health.num_degraded "[1, 2, 3]" --health.onset_probability 0.3
     python recipes/collect.py --plan healthy --episodes_per_task 30 --recording.keep_only_successful true
     python recipes/collect.py --plan healthy --episodes_per_task 30 --execution_noise 0.3   # DART noise, expert labels
     python recipes/collect.py --policy checkpoints/base --plan healthy   # source = policy

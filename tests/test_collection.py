@@ -23,7 +23,8 @@ from hvla.data.collection import (
     random_plan,
     with_execution_noise,
 )
-from hvla.envs import DegradedArmEnv, ExecutionNoise
+from hvla.envs import DegradedArmEnv, ExecutionNoise, HealthDistribution
+from hvla.envs.tasks import TRAIN_INIT_STATES
 from hvla.agents.expert import ExpertPolicy
 from hvla.health import health_from_weakness
 from hvla.agents.episodes import (
@@ -44,15 +45,33 @@ def test_plan_sizes_and_contents():
     assert len(set(paper)) == len(paper)  # no episode twice
     assert len(grid_plan(3)) == 10 * 7 * 4 * 3
     assert len(healthy_plan(2)) == 20
-    multi = random_plan(200, max_degraded_joints=3, seed=1, healthy_fraction=0.0)
+    multi = random_plan(200, HealthDistribution(num_degraded=(1, 2, 3), weakness=(0.2, 0.9), continuous=True), seed=1)
     counts = {int((np.asarray(spec.health) < 1).sum()) for spec in multi}
     assert counts == {1, 2, 3}
+    assert {spec.init_state_id for spec in multi} <= set(TRAIN_INIT_STATES)
     assert random_plan(20, seed=4) == random_plan(20, seed=4)
+    onsets = random_plan(200, HealthDistribution(onset_probability=0.5, onset_steps=(10, 20)), seed=2)
+    steps = [spec.onset_step for spec in onsets if spec.onset_step is not None]
+    assert 60 < len(steps) < 140 and min(steps) >= 10 and max(steps) <= 20
     noisy = with_execution_noise(healthy_plan(2), 0.3)
     assert {spec.execution_noise for spec in noisy} == {0.3} and len(set(healthy_plan(2) + noisy)) == 40
     assert len({spec.seed for spec in healthy_plan(2) + noisy}) == 40  # every episode its own noise
     with pytest.raises(ValueError, match="std"):
         with_execution_noise(healthy_plan(1), 1.5)
+
+
+def test_an_onset_spec_plays_healthy_until_its_step_then_under_its_health():
+    health = health_from_weakness(1, 0.7)
+    spec = EpisodeSpec.make(0, 0, health, onset_step=5)
+    assert spec.metadata(Source.SCRIPTED).degraded_joint == 1
+    assert EpisodeSpec.make(0, 0, np.ones(7)).seed == EpisodeSpec(0, 0, (1.0,) * 7).seed != spec.seed
+    rollout = ExpertEpisodes(cameras=())()(spec)
+    observed = rollout["observation", "health"].numpy()
+    # The failure strikes while step 5 executes: frames 0..5 are healthy, frame 6 on shows it.
+    np.testing.assert_array_equal(observed[:6], np.ones((6, 7)))
+    np.testing.assert_allclose(observed[6:], np.broadcast_to(health, observed[6:].shape), rtol=1e-6)
+    with pytest.raises(ValueError, match="onset_step"):
+        EpisodeSpec.make(0, 0, np.ones(7), onset_step=5)
 
 
 def test_spec_metadata_codes():

@@ -19,7 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker, TransformedEnv
 
 from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
-from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise
+from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise, FailureOnset
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import ACTION_KEY, CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
@@ -34,7 +34,14 @@ class EpisodeStart(Protocol):
 
 
 def play(env: DegradedArmEnv | TransformedEnv, policy, start: EpisodeStart, max_steps: int = MAX_EPISODE_STEPS) -> TensorDictBase:
-    """Reset ``env`` to ``start`` and roll ``policy`` out until done."""
+    """Reset ``env`` to ``start`` and roll ``policy`` out until done.
+
+    A start with an ``onset_step`` (``hvla.data.collection.EpisodeSpec``) runs healthy until that
+    step and under ``start.health`` from it on (a ``FailureOnset`` over ``env`` for this episode).
+    """
+    onset = getattr(start, "onset_step", None)
+    if onset is not None:
+        env = TransformedEnv(env, FailureOnset(after=start.health, onset_step=onset))
     reset = TensorDict(
         task_id=torch.tensor(start.task_id),
         init_state_id=torch.tensor(start.init_state_id),

@@ -1,10 +1,8 @@
 """The configuration of ``recipes/collect.py``: the plan, who plays it, where it is recorded, the simulator."""
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from hvla.configs import require
 from hvla.data.collection import (
@@ -16,9 +14,8 @@ from hvla.data.collection import (
     with_execution_noise,
 )
 from hvla.data.configuration import RecordingConfig
-from hvla.envs import EnvBackend
+from hvla.envs import EnvBackend, HealthDistribution
 from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
-from hvla.health import NUM_JOINTS
 
 
 @dataclass
@@ -27,6 +24,21 @@ class CollectRecordingConfig(RecordingConfig):
 
     # The dataset directory.
     root: Path = Path("outputs/data/expert_paper")
+
+
+@dataclass(frozen=True)
+class RandomPlanHealth(HealthDistribution):
+    """The random plan's health draws (``hvla.envs.HealthDistribution``; every field is a flag, e.g.
+    ``--health.num_degraded "[1, 2, 3]" --health.onset_probability 0.3``)."""
+
+    # Share of fully healthy episodes.
+    healthy_probability: float = 0.1
+    # The possible numbers of degraded joints (drawn uniformly unless num_degraded_probabilities is set).
+    num_degraded: int | tuple[int, ...] = 1
+    # The weakness range (continuous) or levels w = 1 - h.
+    weakness: tuple[float, ...] = (0.2, 0.95)
+    # Draw each weakness uniformly in [weakness[0], weakness[1]].
+    continuous: bool = True
 
 
 @dataclass
@@ -41,8 +53,8 @@ class CollectConfig:
     episodes_per_task: int = 5
     # random plan: number of episodes.
     episodes: int = 500
-    # random plan: up to this many degraded joints per episode.
-    max_joints: int = 1
+    # random plan: the health distribution its episodes are drawn from (onsets included).
+    health: RandomPlanHealth = field(default_factory=RandomPlanHealth)
     # random plan: its seed.
     seed: int = 0
     # Record a checkpoint's rollouts instead of the expert's.
@@ -61,7 +73,6 @@ class CollectConfig:
         require(self.plan in plans, f"--plan must be one of {plans}, got {self.plan!r}")
         for name in ("episodes_per_cell", "episodes_per_task", "episodes", "workers"):
             require(getattr(self, name) >= 1, f"--{name} must be >= 1, got {getattr(self, name)}")
-        require(1 <= self.max_joints <= NUM_JOINTS, f"--max_joints must lie in 1..{NUM_JOINTS}, got {self.max_joints}")
         require(0.0 <= self.execution_noise <= 1.0, f"--execution_noise must lie in [0, 1], got {self.execution_noise}")
         require(self.policy is None or not self.execution_noise,
                 "--execution_noise perturbs the scripted expert's execution; it does not apply to --policy")
@@ -77,13 +88,9 @@ class CollectConfig:
         elif self.plan == "grid":
             plan = grid_plan(self.episodes_per_cell)
         elif self.plan == "random":
-            plan = self._random_plan()
+            plan = random_plan(self.episodes, self.health, TRAIN_INIT_STATES, seed=self.seed)
         else:
             plan = healthy_plan(self.episodes_per_task)
         return with_execution_noise(plan, self.execution_noise)
 
-    def _random_plan(self) -> list[EpisodeSpec]:
-        """``random_plan``'s health, from init states drawn uniformly from the training split."""
-        starts = np.random.default_rng([self.seed, 1]).choice(TRAIN_INIT_STATES, size=self.episodes)
-        plan = random_plan(self.episodes, self.max_joints, seed=self.seed)
-        return [dataclasses.replace(spec, init_state_id=int(start)) for spec, start in zip(plan, starts, strict=True)]
+

@@ -12,7 +12,7 @@ local process pool, submitit or Ray) whose workers each build their env once.
 import dataclasses
 import json
 import zlib
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,33 +24,48 @@ from hvla.data.commits import committed_log
 from hvla.data.configuration import RecordingConfig
 from hvla.data.features import HEALTHY, SEVERAL_JOINTS, SOURCE_KEY, EpisodeMetadata, Source
 from hvla.data.writer import EpisodeWriter
-from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
-from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS
+from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS, HealthDistribution
+from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS, TRAIN_INIT_STATES
 from hvla.evaluation.executors import Executor, make_executor, run_jobs
 from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
 
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """One episode to record: where it starts, with which health, and how much DART noise the
-    expert's executed actions get (``hvla.envs.ExecutionNoise``; 0 = a clean demonstration)."""
+    """One episode to record: where it starts, with which health, from which step, and how much
+    DART noise the expert's executed actions get (``hvla.envs.ExecutionNoise``; 0 = a clean demonstration).
+
+    With ``onset_step`` k the arm is healthy for steps 0..k-1 and ``health`` strikes at step k
+    (``hvla.envs.FailureOnset``): every frame's ``observation.health`` is the health in force.
+    """
 
     task_id: int
     init_state_id: int
     health: tuple[float, ...]
     execution_noise: float = 0.0
+    onset_step: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.onset_step is not None and (self.onset_step < 1 or all(h == 1.0 for h in self.health)):
+            raise ValueError(f"onset_step needs a degraded health and must be >= 1, got {self.onset_step} for {self.health}")
 
     @classmethod
-    def make(cls, task_id: int, init_state_id: int, health: np.ndarray, execution_noise: float = 0.0) -> "EpisodeSpec":
+    def make(
+        cls, task_id: int, init_state_id: int, health: np.ndarray, execution_noise: float = 0.0, onset_step: int | None = None
+    ) -> "EpisodeSpec":
         return cls(
             int(task_id), int(init_state_id) % INIT_STATES_PER_TASK, tuple(float(h) for h in validate_health(health)),
-            float(execution_noise),
+            float(execution_noise), None if onset_step is None else int(onset_step),
         )
 
     @property
     def seed(self) -> int:
-        """A seed that is a pure function of the spec (for the execution noise)."""
-        return zlib.crc32(json.dumps(asdict(self)).encode())
+        """A seed that is a pure function of the spec (for the execution noise; specs without an onset
+        keep the seeds they had before onsets existed)."""
+        fields = asdict(self)
+        if self.onset_step is None:
+            del fields["onset_step"]
+        return zlib.crc32(json.dumps(fields).encode())
 
     def metadata(self, source: Source) -> EpisodeMetadata:
         """Dataset metadata: which joint is degraded (or healthy / several) and how much."""
@@ -109,23 +124,25 @@ def paper_plan() -> list[EpisodeSpec]:
     return degraded + healthy_plan(5, first_init_state=10)
 
 
+#: The random plan's default health: one joint at a continuous weakness, a tenth of the episodes healthy.
+RANDOM_PLAN_HEALTH = HealthDistribution(healthy_probability=0.1, num_degraded=1, weakness=(0.2, 0.95), continuous=True)
+
+
 def random_plan(
     episodes: int,
-    max_degraded_joints: int = 1,
-    weakness_range: tuple[float, float] = (0.2, 0.95),
-    healthy_fraction: float = 0.1,
+    health: HealthDistribution = RANDOM_PLAN_HEALTH,
+    init_states: Sequence[int] = TRAIN_INIT_STATES,
+    tasks: Sequence[int] = range(NUM_TASKS),
     seed: int = 0,
 ) -> list[EpisodeSpec]:
-    """Random tasks, init states and health: 1..``max_degraded_joints`` joints at continuous weakness."""
+    """``episodes`` random tasks, init states (from ``init_states``: the training split by default) and
+    health draws of ``health`` (onsets included): the same distribution the env transforms draw from."""
     rng = np.random.default_rng(seed)
     specs = []
     for _ in range(episodes):
-        health = np.ones(NUM_JOINTS)
-        if rng.random() >= healthy_fraction:
-            count = rng.integers(1, max_degraded_joints + 1)
-            joints = rng.choice(NUM_JOINTS, size=count, replace=False)
-            health[joints] = 1.0 - rng.uniform(*weakness_range, size=count)
-        specs.append(EpisodeSpec.make(rng.integers(NUM_TASKS), rng.integers(INIT_STATES_PER_TASK), health))
+        task, init_state = int(rng.choice(tasks)), int(rng.choice(init_states))
+        vector, onset = health.sample(rng)
+        specs.append(EpisodeSpec.make(task, init_state, vector, onset_step=onset))
     return specs
 
 
