@@ -42,7 +42,6 @@ from hvla.data.caching import base_evaluation_dir, finetune_data_root
 from hvla.data.collection import ensure_dataset
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import (
-    CheckpointAgent,
     comparison_table,
     evaluate_grid,
     paired_differences,
@@ -86,9 +85,9 @@ def main(config: BCFinetuneConfig) -> None:
         "conditions": paper_conditions(evaluation.joints, PAPER_WEAKNESS_LEVELS), "workers": evaluation.workers,
         "episodes_per_cell": evaluation.episodes_per_cell, "first_init_state": evaluation.first_init_state,
     }
-    ours = evaluate_grid([CheckpointAgent(result.model_dir, "health-conditioned", evaluation.execute_steps)], out=out, **grid)
+    ours = evaluate_grid([evaluation.agent(result.model_dir, "health-conditioned")], out=out, **grid)
     base_dir = base_evaluation_dir(config.base, evaluation.execute_steps)
-    base_records = evaluate_grid([CheckpointAgent(config.base, "base", evaluation.execute_steps)], out=base_dir, **grid)
+    base_records = evaluate_grid([evaluation.agent(config.base, "base")], out=base_dir, **grid)
     base_records = base_records[base_records["model"] == "base"].merge(ours[["task", "condition", "episode"]])
     records = pd.concat([base_records, ours], ignore_index=True)
     models = ["base", "health-conditioned"]

@@ -14,18 +14,23 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.configs import parse_config
 from hvla.configs.offline_loss import OfflineLossConfig
 from hvla.data import open_training_dataset
+from hvla.devices import autocast, resolve_device
 from hvla.evaluation import parse_checkpoint
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives.bc import ACTION_GROUPS, chunk_l1_by_condition
 
 
 def main(config: OfflineLossConfig) -> None:
+    device = resolve_device(config.device)
     agents = [parse_checkpoint(argument) for argument in config.checkpoint]
     dataset = open_training_dataset(config.data)
-    tables = {
-        agent.name: chunk_l1_by_condition(HealthConditionedVLA.from_pretrained(agent.checkpoint), dataset, config.frames, config.seed)
-        for agent in agents
-    }
+    with autocast(device, config.precision):
+        tables = {
+            agent.name: chunk_l1_by_condition(
+                HealthConditionedVLA.from_pretrained(agent.checkpoint, device=device), dataset, config.frames, config.seed
+            )
+            for agent in agents
+        }
     table = pd.concat(tables, axis=1).swaplevel(axis=1)[list(ACTION_GROUPS)]
     if config.joints is not None:
         table = table[table.index.get_level_values("joint").isin(config.joints)]

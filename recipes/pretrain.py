@@ -27,7 +27,7 @@ from hvla.configs.pretrain import PretrainConfig
 from hvla.data import load_quantile_stats, open_training_dataset
 from hvla.data.caching import healthy_data_root
 from hvla.data.collection import ensure_dataset
-from hvla.evaluation import CheckpointAgent, evaluate_grid, paper_conditions
+from hvla.evaluation import evaluate_grid, paper_conditions
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
 from hvla.trainers import export_model, train
 
@@ -59,7 +59,7 @@ def main(config: PretrainConfig) -> None:
         out = config.output / "evaluation"
         shutil.rmtree(out, ignore_errors=True)
         records = evaluate_grid(
-            [CheckpointAgent(result.model_dir, "base", evaluation.execute_steps)], paper_conditions(evaluation.joints), out,
+            [evaluation.agent(result.model_dir, "base")], paper_conditions(evaluation.joints), out,
             episodes_per_cell=evaluation.episodes_per_cell, workers=evaluation.workers,
             first_init_state=evaluation.first_init_state,
         )

@@ -82,7 +82,7 @@ def main(config: RLRefineConfig) -> None:
     torch.set_num_threads(config.threads)
     policy = HealthConditionedVLA.from_pretrained(config.checkpoint)
     config.output.mkdir(parents=True, exist_ok=True)
-    bc = CheckpointAgent(config.checkpoint, "bc", config.eval.execute_steps)
+    bc = config.eval.agent(config.checkpoint, "bc")
     if config.eval.enabled:
         evaluate_models([bc], config)
 
@@ -92,7 +92,7 @@ def main(config: RLRefineConfig) -> None:
     print(training_summary(result.history))
 
     if config.eval.enabled:
-        records = evaluate_models([bc, CheckpointAgent(result.model_dir, "rl", config.eval.execute_steps)], config)
+        records = evaluate_models([bc, config.eval.agent(result.model_dir, "rl")], config)
         write_report(records, config.output / "evaluation", ["bc", "rl"], PAPER_WEAKNESS_LEVELS, config.eval.joints)
         print(f"tables, cells.csv and heatmaps: {config.output / 'evaluation'}")
         print(to_markdown(comparison_table(records, ["bc", "rl"], PAPER_WEAKNESS_LEVELS, config.eval.joints)))

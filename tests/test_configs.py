@@ -55,6 +55,12 @@ FLAG_MATRIX = [
     (EvaluateConfig, ["--expert", "[aware]", "--video_cells", "[0:J9-w0.5]"], "--video_cells"),
     (EvaluateConfig, ["--expert", "[aware]", "--submitit_option", "[partition]"], "--submitit_option"),
     (EvaluateConfig, [], "nothing to evaluate"),
+    (EvaluateConfig, ["--expert", "[aware]", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),
+    (EvaluateConfig, ["--expert", "[aware]", "--precision", "fp16"], "--precision must be one of"),
+    (BCFinetuneConfig, ["--train.device", "cuda:x"], "--train.device must be"),
+    (BCFinetuneConfig, ["--train.precision", "fp16"], "--train.precision must be one of"),
+    (BCFinetuneConfig, ["--eval.device", "gpu"], "--eval.device must be"),
+    (PretrainConfig, ["--train.device", "tpu"], "--train.device must be"),
 ]
 
 
@@ -71,6 +77,8 @@ def test_a_bad_flag_stops_the_recipe_at_parse_time_naming_the_flag(config_class,
         (["--refine.group_size", "3"], "group_size >= 2 dividing episodes_per_iteration"),
         (["--refine.num_degraded", "[8]"], "--refine.num_degraded"),
         (["--eval.episodes_per_cell", "21"], "--eval.first_init_state with --eval.episodes_per_cell"),
+        (["--refine.device", "tpu"], "--refine.device must be"),
+        (["--refine.precision", "int8"], "--refine.precision must be one of"),
     ],
 )
 def test_rl_refine_refuses_bad_settings_before_its_first_evaluation(health_checkpoint, args, message):

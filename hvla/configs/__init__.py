@@ -10,11 +10,14 @@ the recipe before it records, trains or writes anything.
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import draccus
 from draccus.utils import DecodingError, ParsingError
 
+from hvla.devices import check_device_flags
 from hvla.envs.tasks import INIT_STATES_PER_TASK, check_init_states
+from hvla.evaluation.agents import CheckpointAgent
 from hvla.evaluation.grid import cell_init_states
 from hvla.health import NUM_JOINTS
 from hvla.keys import CHUNK_SIZE
@@ -51,6 +54,10 @@ class EvalConfig:
     workers: int = 2
     # Checkpoints run this many actions of each chunk before re-planning (null: the whole chunk, as the paper).
     execute_steps: int | None = None
+    # Where the checkpoints run: auto (cuda, else mps, else cpu), cpu, cuda, cuda:<index> or mps (the simulation stays on the CPU).
+    device: str = "auto"
+    # fp32, or bf16 autocast of the checkpoints' forward pass.
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         self.joints = tuple(self.joints)
@@ -66,6 +73,7 @@ class EvalConfig:
             self.execute_steps is None or 1 <= self.execute_steps <= CHUNK_SIZE,
             f"--eval.execute_steps must lie in 1..{CHUNK_SIZE} or be null, got {self.execute_steps}",
         )
+        check_device_flags(self.device, self.precision, "eval.")
         check_init_states(
             cell_init_states(self.episodes_per_cell, self.first_init_state), "eval",
             "--eval.first_init_state with --eval.episodes_per_cell",
@@ -74,3 +82,7 @@ class EvalConfig:
     @property
     def enabled(self) -> bool:
         return self.episodes_per_cell > 0
+
+    def agent(self, checkpoint: Path, name: str) -> CheckpointAgent:
+        """``checkpoint`` under these execution settings (re-planning, device, precision)."""
+        return CheckpointAgent(checkpoint, name, self.execute_steps, self.device, self.precision)

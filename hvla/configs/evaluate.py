@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hvla.configs import require
+from hvla.devices import check_device_flags
 from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, PAPER_WEAKNESS_LEVELS, EnvBackend
 from hvla.envs.tasks import EVAL_INIT_STATES, INIT_STATES_PER_TASK
 from hvla.evaluation import (
@@ -33,6 +34,10 @@ class EvaluateConfig:
     checkpoint: list[str] = field(default_factory=list)
     # Checkpoints run this many actions of each chunk before re-planning (null: the whole chunk, as the paper).
     execute_steps: int | None = None
+    # Where the checkpoints run: auto (cuda, else mps, else cpu), cpu, cuda, cuda:<index> or mps (the simulation stays on the CPU).
+    device: str = "auto"
+    # fp32, or bf16 autocast of the checkpoints' forward pass.
+    precision: str = "fp32"
     # The scripted expert: aware (of health) and/or blind.
     expert: list[str] = field(default_factory=list)
     # The model the tables compare to (default: the first given).
@@ -78,6 +83,7 @@ class EvaluateConfig:
     def __post_init__(self) -> None:
         if self.first_init_state is None:
             self.first_init_state = EVAL_INIT_STATES.start
+        check_device_flags(self.device, self.precision)
         require(not set(self.expert) - {"aware", "blind"}, f"--expert takes aware and/or blind, got {self.expert}")
         require(not set(self.suites) - set(SUITES), f"--suites must be among {list(SUITES)}, got {self.suites}")
         require(self.executor in EXECUTORS, f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
@@ -109,7 +115,7 @@ class EvaluateConfig:
 
     def agents(self) -> list[Agent]:
         """The checkpoints (checked to load) and experts, in the order given."""
-        checkpoints = [parse_checkpoint(c, self.execute_steps) for c in self.checkpoint]
+        checkpoints = [parse_checkpoint(c, self.execute_steps, self.device, self.precision) for c in self.checkpoint]
         return checkpoints + [ExpertAgent(kind == "aware") for kind in self.expert]
 
     def conditions(self) -> list[Condition]:

@@ -14,10 +14,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
+from hvla.devices import OnDevice, check_precision, resolve_device
 from hvla.keys import CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig, weights_digest
 from hvla.modules.policy import CONFIG_FILE
@@ -74,12 +76,15 @@ class CheckpointAgent:
 
     ``execute_steps`` actions of each chunk run before the next query (default: the whole chunk).
     ``weights`` is the digest of the weights found then; a worker loads exactly those, and fails
-    if the directory was re-saved meanwhile.
+    if the directory was re-saved meanwhile. The policy runs on ``device`` (resolved here, e.g.
+    ``auto``) at ``precision`` through :class:`~hvla.devices.OnDevice`; the env stays on the CPU.
     """
 
     checkpoint: Path
     name: str = ""
     execute_steps: int | None = None
+    device: str = "cpu"
+    precision: str = "fp32"
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
     render_every: int = field(init=False, compare=False)
@@ -103,20 +108,31 @@ class CheckpointAgent:
         if self.execute_steps is not None and not 1 <= self.execute_steps <= config.head.chunk_size:
             raise ValueError(f"checkpoint {self.checkpoint}: execute_steps must lie in 1..{config.head.chunk_size}, got {self.execute_steps}")
         object.__setattr__(self, "render_every", self.execute_steps or config.head.chunk_size)
+        device = resolve_device(self.device, "device")
+        check_precision(self.precision, device, "precision")
+        object.__setattr__(self, "device", str(device))
 
     def describe(self) -> str:
         replanning = f", re-planning every {self.execute_steps} steps" if self.execute_steps else ""
-        return f"checkpoint {self.checkpoint} (weights {self.weights}){replanning}"
+        return f"checkpoint {self.checkpoint} (weights {self.weights}) on {self.device} at {self.precision}{replanning}"
 
     def identity(self) -> dict[str, Any]:
-        return {"agent": "checkpoint", "weights": self.weights, "config": self.config.to_dict(), "execute_steps": self.render_every}
+        """The weights, config and re-planning; the device type and precision too where they are not the CPU at
+        fp32 (other kernels and bf16 change outcomes; records made on the CPU keep their ids)."""
+        identity = {"agent": "checkpoint", "weights": self.weights, "config": self.config.to_dict(), "execute_steps": self.render_every}
+        device_type = torch.device(self.device).type
+        if (device_type, self.precision) != ("cpu", "fp32"):
+            identity.update(device=device_type, precision=self.precision)
+        return identity
 
     def build(self, env: EnvBase) -> TensorDictModuleBase:
         policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights)
-        return ChunkedPolicy(policy, execute_steps=self.execute_steps)
+        return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps)
 
 
-def parse_checkpoint(argument: str, execute_steps: int | None = None) -> CheckpointAgent:
+def parse_checkpoint(
+    argument: str, execute_steps: int | None = None, device: str = "cpu", precision: str = "fp32"
+) -> CheckpointAgent:
     """``NAME=PATH`` or ``PATH`` (named after its directory), as given to ``--checkpoint``."""
     name, sep, path = argument.partition("=")
-    return CheckpointAgent(Path(path), name, execute_steps) if sep else CheckpointAgent(Path(argument), execute_steps=execute_steps)
+    return CheckpointAgent(Path(path) if sep else Path(argument), name if sep else "", execute_steps, device, precision)

@@ -215,8 +215,11 @@ class HealthConditionedVLA(TensorDictSequential):
                 stale.unlink(missing_ok=True)
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike, weights_digest: str | None = None) -> "HealthConditionedVLA":
-        """Load a ``save_pretrained`` checkpoint, in eval mode.
+    def from_pretrained(
+        cls, directory: str | os.PathLike, weights_digest: str | None = None, device: str | torch.device = "cpu"
+    ) -> "HealthConditionedVLA":
+        """Load a ``save_pretrained`` checkpoint, in eval mode, on ``device`` (checkpoints hold CPU tensors,
+        whatever device saved them).
 
         The weights' SHA-256 is checked against the one ``config.json`` records (a corrupt file
         raises ValueError naming it); ``weights_digest`` (see :func:`weights_digest`) also demands
@@ -231,7 +234,7 @@ class HealthConditionedVLA(TensorDictSequential):
             )
         model = cls(HealthVLAConfig.from_dict(manifest["config"]))
         model.load_checked_state_dict(tensors, source=str(Path(directory) / manifest["weights_file"]))
-        return model.eval()
+        return model.to(device).eval()
 
     @classmethod
     def from_base(cls, base_directory: str | os.PathLike, **overrides: Any) -> "HealthConditionedVLA":

@@ -35,7 +35,10 @@ VALUE_KEY = "state_value"
 
 
 class ChunkGaussian(nn.Module):
-    """(normalised chunk [.., C, A]) -> (loc [.., C*A], scale [.., C*A]), scale = exp(log_std) per action dim."""
+    """(normalised chunk [.., C, A]) -> (loc [.., C*A], scale [.., C*A]), scale = exp(log_std) per action dim.
+
+    Both are float32 whatever the policy's autocast precision, so PPO's log-prob ratios stay exact.
+    """
 
     def __init__(self, chunk_size: int = CHUNK_SIZE, action_dim: int = ACTION_DIM, init_std: float = 0.1) -> None:
         super().__init__()
@@ -43,7 +46,7 @@ class ChunkGaussian(nn.Module):
         self.log_std = nn.Parameter(torch.full((action_dim,), math.log(init_std)))
 
     def forward(self, normalized_chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc = normalized_chunk.flatten(-2)
+        loc = normalized_chunk.flatten(-2).float()
         return loc, self.log_std.exp().repeat(self.chunk_size).expand_as(loc)
 
 

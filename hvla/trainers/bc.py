@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from hvla.data import batch_to_tensordict, make_dataloader, read_episode_metadata
 from hvla.data.features import META_SUCCESS
+from hvla.devices import autocast, check_device_flags, cpu_copy, resolve_device
 from hvla.evaluation.plots import plot_loss_curve
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives import add_bc_targets, chunk_bc_loss
@@ -68,6 +69,10 @@ class TrainConfig:
     log_every: int = 20
     # Publish a resumable checkpoint every this many steps.
     checkpoint_every: int = 200
+    # Where the model trains: auto (cuda, else mps, else cpu), cpu, cuda, cuda:<index> or mps (data stays on the CPU).
+    device: str = "auto"
+    # fp32, or bf16 autocast of the forward pass and the loss (weights, optimiser state and checkpoints stay fp32).
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "grad_accumulation", "log_every", "checkpoint_every"):
@@ -79,6 +84,7 @@ class TrainConfig:
         _require(0 < self.decay_factor <= 1, f"--train.decay_factor must lie in (0, 1], got {self.decay_factor}")
         _require(self.num_workers >= 0, f"--train.num_workers must be >= 0, got {self.num_workers}")
         _require(self.grad_clip is None or self.grad_clip > 0, f"--train.grad_clip must be > 0 or null, got {self.grad_clip}")
+        check_device_flags(self.device, self.precision, "train.")
 
     @classmethod
     def paper(cls) -> "TrainConfig":
@@ -137,13 +143,16 @@ def train(
     """Train ``policy`` on ``dataset`` (from ``hvla.data.open_training_dataset``) with chunk L1 BC.
 
     ``trainable`` names parameter groups to train (``policy.parameter_groups()``); None trains
-    everything. Resumes from ``output_dir/latest`` when it exists. Warns when a dataset holds no
-    successful episode (see :func:`warn_without_successes`).
+    everything. Resumes from ``output_dir/latest`` when it exists (on any device). Warns when a
+    dataset holds no successful episode (see :func:`warn_without_successes`). ``policy`` is moved to
+    ``config.device`` and stays there; each batch crosses to it once.
     """
     output_dir = Path(output_dir)
+    device = resolve_device(config.device, "--train.device")
     warn_without_successes(dataset)
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
+    policy.to(device)
     if trainable is None:
         parameters = list(policy.parameters())
         for parameter in parameters:
@@ -161,7 +170,10 @@ def train(
     micro = config.grad_accumulation
     sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, step * micro, config.steps * micro)
     # batch_size=1 and shuffle=False are what DataLoader demands alongside a batch_sampler.
-    loader = make_dataloader(dataset, batch_size=1, shuffle=False, batch_sampler=sampler, num_workers=config.num_workers)
+    loader = make_dataloader(
+        dataset, batch_size=1, shuffle=False, batch_sampler=sampler, num_workers=config.num_workers,
+        pin_memory=device.type == "cuda",
+    )
     batches = iter(loader)  # draws the loader's base seed from torch's RNG: restore it afterwards
     if rng_state is not None:
         torch.set_rng_state(rng_state)
@@ -169,8 +181,9 @@ def train(
     progress = tqdm(total=config.steps, initial=step, desc="training", unit="step")
     running, micro_done = 0.0, 0
     for batch in batches:
-        batch = add_bc_targets(batch_to_tensordict(batch), policy, config.clip_action_targets)
-        loss = loss_module(batch)["loss_bc"]
+        batch = add_bc_targets(batch_to_tensordict(batch).to(device, non_blocking=True), policy, config.clip_action_targets)
+        with autocast(device, config.precision):
+            loss = loss_module(batch)["loss_bc"]
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
         (loss / micro).backward()
@@ -195,7 +208,7 @@ def train(
             state = {
                 "step": step,
                 "config": dataclasses.asdict(config),
-                "optimizer": optimizer.state_dict(),
+                "optimizer": cpu_copy(optimizer.state_dict()),
                 "scheduler": scheduler.state_dict(),
                 "rng": torch.get_rng_state(),
                 "history": history,
@@ -228,7 +241,7 @@ def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, histo
     """Load the latest checkpoint into the given objects; returns its step and RNG state."""
 
     def check(state: dict) -> None:
-        free = ["steps", "num_workers"]
+        free = ["steps", "num_workers", "device", "precision"]
         saved_config = TrainConfig(**state["config"])
         if all(saved_config.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
             # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.

@@ -29,6 +29,7 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
+from hvla.devices import OnDevice, autocast, check_device_flags, cpu_copy, resolve_device
 from hvla.envs.health_transforms import HealthDistribution
 from hvla.envs.refine import PRIVILEGED_STATE_KEY, make_refine_env
 from hvla.evaluation.plots import plot_learning_curve
@@ -96,8 +97,14 @@ class RefineConfig:
     seed: int = 0
     # Publish a resumable checkpoint every this many iterations.
     checkpoint_every: int = 10
+    # Where the policy and the RL heads run: auto (cuda, else mps, else cpu), cpu, cuda, cuda:<index> or mps
+    # (the simulation stays on the CPU).
+    device: str = "auto"
+    # fp32, or bf16 autocast of the policy in collection and in the PPO update (the Gaussian stays fp32).
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
+        check_device_flags(self.device, self.precision, "refine.")
         if self.advantage not in ("group", "gae"):
             raise ValueError(f"advantage must be 'group' or 'gae', got {self.advantage!r}")
         if self.advantage == "group" and (self.group_size < 2 or self.episodes_per_iteration % self.group_size):
@@ -155,11 +162,12 @@ def refine(
     iteration); incomplete GRPO groups of the interrupted run are dropped.
     """
     output_dir = Path(output_dir)
+    device = resolve_device(config.device, "--refine.device")
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    policy.eval()
+    policy.to(device).eval()
     policy.set_trainable(trainable)
-    heads = RLHeads(config, policy)
+    heads = RLHeads(config, policy).to(device)
     actor = make_chunk_actor(policy, heads.gaussian)
     critic = make_value_operator(heads.value) if heads.value is not None else None
     loss_module = make_ppo_loss(actor, critic, config.clip_epsilon, config.entropy_coeff)
@@ -190,7 +198,10 @@ def refine(
     )
     collector = Collector(
         env,
-        make_exploration_policy(actor, policy),
+        OnDevice(make_exploration_policy(actor, policy), device, config.precision),
+        policy_device=device,
+        env_device="cpu",
+        storing_device=device,
         frames_per_batch=config.num_envs,
         total_frames=-1,
         trajs_per_batch=config.episodes_per_iteration,
@@ -207,7 +218,7 @@ def refine(
             batch = set_chunk_reward(next(batches))
             collected = time.perf_counter()
             record = _episode_stats(batch, config.max_episode_steps)
-            record.update(_update(batch, advantage, loss_module, optimizer, parameters, config))
+            record.update(_update(batch, advantage, loss_module, optimizer, parameters, config, device))
             iteration += 1
             record.update(
                 iteration=iteration,
@@ -226,7 +237,7 @@ def refine(
                 state = {
                     "iteration": iteration,
                     "config": dataclasses.asdict(config),
-                    "optimizer": optimizer.state_dict(),
+                    "optimizer": cpu_copy(optimizer.state_dict()),
                     "rng": torch.get_rng_state(),
                     "history": history,
                 }
@@ -259,10 +270,11 @@ def _env_steps(batch: TensorDictBase, max_episode_steps: int) -> int:
     return int(torch.round((after - before) * max_episode_steps).sum())
 
 
-def _update(batch, advantage, loss_module, optimizer, parameters, config: RefineConfig) -> dict[str, float]:
-    """Advantages, then ``ppo_epochs`` passes of shuffled minibatches; returns mean loss terms."""
+def _update(batch, advantage, loss_module, optimizer, parameters, config: RefineConfig, device: torch.device) -> dict[str, float]:
+    """Advantages, then ``ppo_epochs`` passes of shuffled minibatches (forward passes under ``config.precision``);
+    returns mean loss terms."""
     add_potential_shaping(batch, config.shaping_coef, config.gamma)
-    with torch.no_grad():
+    with torch.no_grad(), autocast(device, config.precision):
         if isinstance(advantage, MCAdvantage):
             batch = advantage.inv(add_group_key(batch))
         else:
@@ -272,7 +284,8 @@ def _update(batch, advantage, loss_module, optimizer, parameters, config: Refine
     if batch is not None:
         for _ in range(config.ppo_epochs):
             for indices in torch.randperm(batch.numel()).tensor_split(max(1, batch.numel() // config.minibatch_size)):
-                losses = loss_module(batch[indices])
+                with autocast(device, config.precision):
+                    losses = loss_module(batch[indices])
                 loss = sum(value for name, value in losses.items() if name.startswith("loss_"))
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"non-finite PPO loss {loss.item()}")
@@ -294,7 +307,7 @@ def _update(batch, advantage, loss_module, optimizer, parameters, config: Refine
 def _resume(output_dir: Path, policy, heads: RLHeads, optimizer, config: RefineConfig, history) -> int:
     """Load the latest checkpoint into the given objects; returns its iteration (0 when there is none)."""
     current = dataclasses.asdict(config)
-    free = ("iterations", "num_envs", "checkpoint_every")
+    free = ("iterations", "num_envs", "checkpoint_every", "device", "precision")
     state = load_checkpoint(
         output_dir, policy, {HEADS_FILE: heads}, check=lambda s: check_same_settings(output_dir, s["config"], current, free)
     )
