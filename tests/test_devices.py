@@ -7,12 +7,12 @@ import torch
 from tensordict import TensorDict
 from transformers import AutoConfig, AutoModel, PreTrainedTokenizerFast, Qwen2Config
 
+from hvla.agents.episodes import ExpertEpisodes
 from hvla.configs import parse_config
 from hvla.configs.bc_finetune import BCFinetuneConfig
 from hvla.configs.evaluate import EvaluateConfig
 from hvla.data import EpisodeWriter, RecordingConfig, Source, load_quantile_stats, open_training_dataset
 from hvla.data.collection import collect, healthy_plan
-from hvla.agents.episodes import ExpertEpisodes
 from hvla.devices import OnDevice, autocast, cpu_copy, resolve_device
 from hvla.evaluation import CheckpointAgent
 from hvla.keys import ACTION_CHUNK_KEY, CAMERAS, HEALTH_KEY, INSTRUCTION_KEY, STATE_KEY, image_key
