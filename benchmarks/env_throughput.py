@@ -27,12 +27,12 @@ import time
 from collections.abc import Callable
 from functools import partial
 
-import hvla  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
 import mujoco
 import numpy as np
 import torch
 from torchrl.envs import ParallelEnv
 
+import hvla  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
 from hvla.envs import DegradedArmEnv, EnvBackend
 from hvla.envs.sim import ArmSim, MultiCameraRenderer, SimConfig
 

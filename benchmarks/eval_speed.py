@@ -20,8 +20,9 @@ import os
 import tempfile
 from pathlib import Path
 
-import hvla  # noqa: F401  (headless rendering)
 import torch
+
+import hvla  # noqa: F401  (headless rendering)
 from hvla.envs import MAX_EPISODE_STEPS
 from hvla.evaluation import CheckpointAgent, Condition, ExpertAgent, evaluate, grid_episodes, make_executor
 from hvla.modules import HealthConditionedVLA, HealthVLAConfig

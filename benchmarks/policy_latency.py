@@ -9,10 +9,10 @@ a full Qwen2.5-0.5B backbone needs its weights on disk and is not timed here.
 """
 
 import argparse
-from functools import partial
 import statistics
 import time
 from collections.abc import Callable
+from functools import partial
 
 import torch
 from tensordict import NonTensorStack, TensorDict

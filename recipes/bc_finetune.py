@@ -65,7 +65,7 @@ def main(config: BCFinetuneConfig) -> None:
 
     data = config.data.path or ensure_dataset(
         finetune_data_root(config.data.episodes_per_cell, config.data.healthy_per_task, config.data.execution_noise,
-                           config.base if config.data.policy_first else None),
+                           config.base if config.data.policy_first else None, config.data.random_specs()),
         config.data.plan(),
         PolicyFirstEpisodes(config.base) if config.data.policy_first else ExpertEpisodes(),
         workers=config.workers,

@@ -61,7 +61,7 @@ def run(config: EvaluateConfig, agents: list[Agent]) -> None:
                          config.filmed_cells(), backend=config.env)
         finished = True
     except KeyboardInterrupt:
-        raise SystemExit(f"interrupted: the finished episodes are in {config.out / RECORDS_FILE}; run again to resume")
+        raise SystemExit(f"interrupted: the finished episodes are in {config.out / RECORDS_FILE}; run again to resume") from None
     finally:
         executor.close(cancel=not finished)
     for s in stats:

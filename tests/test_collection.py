@@ -9,9 +9,15 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
+from hvla.agents.episodes import (
+    ExpertEpisodes,
+    ExpertLabelledEpisodes,
+    PolicyEpisodes,
+    PolicyFirstEpisodes,
+    play,
+)
+from hvla.agents.expert import ExpertPolicy
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
-from hvla.data.features import ACTION_EXECUTED, EXECUTED_ACTION_KEY, SOURCE_KEY
-from hvla.data.commits import LOG_NAME
 from hvla.data.collection import (
     EpisodeSpec,
     collect,
@@ -23,17 +29,11 @@ from hvla.data.collection import (
     random_plan,
     with_execution_noise,
 )
+from hvla.data.commits import LOG_NAME
+from hvla.data.features import ACTION_EXECUTED, EXECUTED_ACTION_KEY, SOURCE_KEY
 from hvla.envs import DegradedArmEnv, ExecutionNoise, HealthDistribution
 from hvla.envs.tasks import TRAIN_INIT_STATES
-from hvla.agents.expert import ExpertPolicy
 from hvla.health import health_from_weakness
-from hvla.agents.episodes import (
-    ExpertEpisodes,
-    ExpertLabelledEpisodes,
-    PolicyEpisodes,
-    PolicyFirstEpisodes,
-    play,
-)
 
 SHIPPED_BASE = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
 

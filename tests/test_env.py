@@ -367,7 +367,7 @@ def test_batched_env_specs_and_partial_reset():
         assert env.elapsed_steps.tolist() == [2, 0, 2] and int(out["task_id"][1]) == 7
         assert out["language_instruction"][1] == TASKS[7].instruction
         with pytest.raises(RuntimeError, match="env.sims"):
-            env.sim
+            _ = env.sim
     finally:
         env.close()
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from hvla.agents.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
 from hvla.envs import DegradedArmEnv
 from hvla.envs.sim import ArmSim, SimConfig
-from hvla.agents.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
 from hvla.health import health_from_weakness
 
 

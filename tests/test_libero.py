@@ -13,12 +13,12 @@ from torchrl.envs.utils import check_env_specs
 
 pytest.importorskip("libero", reason="the LIBERO backend needs the libero extra")
 
-from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset  # noqa: E402
+from hvla.agents.episodes import play  # noqa: E402
 from hvla.agents.expert import ExpertPolicy  # noqa: E402
+from hvla.data.collection import EpisodeSpec  # noqa: E402
+from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset  # noqa: E402
 from hvla.health import health_from_weakness  # noqa: E402
 from hvla.keys import CAMERAS, image_key  # noqa: E402
-from hvla.agents.episodes import play  # noqa: E402
-from hvla.data.collection import EpisodeSpec  # noqa: E402
 
 SIZE = 64
 

@@ -90,6 +90,20 @@ def test_cache_names_follow_the_plan_and_the_checkpoint(tmp_path):
     assert expert_labelled_data_root(data, SHIPPED_BASE, 0.5) != expert_labelled_data_root(data, SHIPPED_BASE, 0.5, policy_first=True)
 
 
+def test_bc_finetune_random_episodes_join_the_plan_dagger_replays_and_name_the_cache():
+    flags = ["--data.random_episodes", "12", "--data.health.num_degraded", "[2, 3]", "--data.health.onset_probability", "0.5"]
+    data = parse_config(BCFinetuneConfig, flags).data
+    default = parse_config(BCFinetuneConfig, []).data
+    extra = data.random_specs()
+    assert default.random_specs() == [] and data.clean_plan() == default.clean_plan() + extra and len(extra) == 12
+    assert all(2 <= sum(h < 1 for h in spec.health) <= 3 for spec in extra)
+    assert any(spec.onset_step is not None for spec in extra)
+    assert all(spec.init_state_id < 30 for spec in extra)
+    assert finetune_data_root(1, 5, random_specs=extra) != finetune_data_root(1, 5)
+    with pytest.raises(SystemExit, match="random_episodes"):
+        parse_config(BCFinetuneConfig, ["--data.random_episodes", "-1"])
+
+
 def test_differences_beyond_noise_lists_the_significant_cells_and_the_pool():
     paired = pd.DataFrame([
         {"condition": "J1-w0.9", "pairs": 10, "model_successes": 9, "baseline_successes": 1, "p_value": 0.004},

@@ -14,6 +14,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from hvla.envs import DegradedArmEnv, RandomHealth
+from hvla.envs.refine import PRIVILEGED_STATE_KEY, EpisodeStarts, RefineEnvFactory
 from hvla.envs.scene import PLATE_HEIGHT
 from hvla.envs.sim import TARGET_BOWL
 from hvla.keys import ACTION_CHUNK_KEY
@@ -24,7 +25,6 @@ from hvla.modules import (
     HealthConditionedVLA,
     HealthVLAConfig,
 )
-from hvla.envs.refine import PRIVILEGED_STATE_KEY, EpisodeStarts, RefineEnvFactory
 from hvla.modules.rl_heads import (
     SAMPLE_LOG_PROB_KEY,
     SAMPLED_CHUNK_KEY,

@@ -11,9 +11,9 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from hvla.agents.teleop import Command, Phase, TeleopInput, TeleopSession, key_map_text, parse_args, run_teleop
 from hvla.data import DEFAULT_REPO_ID, SEVERAL_JOINTS, EpisodeWriter, RecordingConfig, read_episode_metadata
 from hvla.envs import ArmSim, DegradedArmEnv, SimConfig
-from hvla.agents.teleop import Command, Phase, TeleopInput, TeleopSession, key_map_text, parse_args, run_teleop
 
 N, SAVE, DISCARD, QUIT = pygame.K_n, pygame.K_RETURN, pygame.K_BACKSPACE, pygame.K_ESCAPE
 OPEN, CLOSE = -1.0, 1.0

@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import load_file
 from torch.utils.data import ConcatDataset
 
+from hvla.agents.episodes import ExpertEpisodes
 from hvla.data import (
     EpisodeWriter,
     RecordingConfig,
@@ -30,7 +31,6 @@ from hvla.modules import (
     HealthVLAConfig,
 )
 from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
-from hvla.agents.episodes import ExpertEpisodes
 from hvla.trainers import TRAINER_STATE, StepBatchSampler, TrainConfig, train
 from hvla.trainers.checkpointing import CHECKSUMS
 

@@ -18,9 +18,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker, TransformedEnv
 
+from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise, FailureOnset
-from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.keys import ACTION_KEY, CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
 

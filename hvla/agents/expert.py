@@ -51,14 +51,14 @@ class ExpertConfig:
     #: a weak wrist turns the hand slowly, and chasing the orientation error at the full gain
     #: saturates the rotation commands, which the controller then spreads over the other joints,
     #: dragging the hand off its path. Only the wrist J5 by default: the expert solves J4 and J6
-    #: at every level either way, and their scaled demonstrations were harder to imitate
-    #: (README, Data). () keeps the gain fixed.
+    #: at every level either way, and their scaled demonstrations are harder to imitate
+    #: (``docs/data.md``). () keeps the gain fixed.
     rotation_gain_joints: tuple[int, ...] = (5,)
     #: When the checks reject the preferred (first) candidate, rehearse it in the simulation (state
     #: saved and restored; built-in scene only) and keep it if the rehearsal succeeds. The checks
-    #: are conservative: at J5 w=0.9 they reject the nominal grasp, which the controller executes
-    #: (that cell's ceiling 97 -> 99%), and the expert switched to a turned grasp from another side
-    #: that a policy sees in a few demonstrations only (README, Data).
+    #: are conservative: at J5 w=0.9 they reject the nominal grasp, which the controller executes,
+    #: and without the rehearsal the expert switches to a turned grasp from another side that a
+    #: policy sees in a few demonstrations only (``docs/data.md``).
     rehearse_preferred_plan: bool = True
 
 

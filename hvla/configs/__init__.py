@@ -16,6 +16,7 @@ import draccus
 from draccus.utils import DecodingError, ParsingError
 
 from hvla.devices import check_device_flags
+from hvla.envs.health_transforms import HealthDistribution
 from hvla.envs.tasks import INIT_STATES_PER_TASK, check_init_states
 from hvla.evaluation.agents import CheckpointAgent
 from hvla.evaluation.grid import cell_init_states
@@ -37,6 +38,21 @@ def require(condition: bool, message: str) -> None:
     """Raise ValueError with ``message`` (which names the flag and its allowed values) unless ``condition``."""
     if not condition:
         raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class RandomPlanHealth(HealthDistribution):
+    """The random plan's health draws (``hvla.envs.HealthDistribution``; every field is a flag, e.g.
+    ``--health.num_degraded "[1, 2, 3]" --health.onset_probability 0.3``)."""
+
+    # Share of fully healthy episodes.
+    healthy_probability: float = 0.1
+    # The possible numbers of degraded joints (drawn uniformly unless num_degraded_probabilities is set).
+    num_degraded: int | tuple[int, ...] = 1
+    # The weakness range (continuous) or levels w = 1 - h.
+    weakness: tuple[float, ...] = (0.2, 0.95)
+    # Draw each weakness uniformly in [weakness[0], weakness[1]].
+    continuous: bool = True
 
 
 @dataclass

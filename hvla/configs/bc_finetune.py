@@ -3,14 +3,15 @@
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hvla.configs import EvalConfig, require
+from hvla.configs import EvalConfig, RandomPlanHealth, require
 from hvla.data.collection import (
     EpisodeSpec,
     grid_plan,
     healthy_plan,
+    random_plan,
     with_execution_noise,
 )
-from hvla.envs.tasks import check_init_states
+from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
 from hvla.trainers.bc import TrainConfig
 from hvla.trainers.dagger import DaggerConfig, MethodConfig
 
@@ -32,6 +33,12 @@ class FinetuneDataConfig:
     execution_noise: float = 0.0
     # When recording: the base plays each episode and the expert demonstrates only those it fails.
     policy_first: bool = False
+    # When recording: also this many episodes with health drawn from --data.health (DAgger replays them too).
+    random_episodes: int = 0
+    # The random episodes' health: multi-joint, continuous weakness, onsets (hvla.envs.HealthDistribution).
+    health: RandomPlanHealth = field(default_factory=RandomPlanHealth)
+    # The random episodes' seed (tasks, init states and health draws).
+    random_seed: int = 0
 
     def __post_init__(self) -> None:
         require(self.episodes_per_cell >= 1, f"--data.episodes_per_cell must be >= 1, got {self.episodes_per_cell}")
@@ -43,13 +50,18 @@ class FinetuneDataConfig:
         )
         check_init_states([s.init_state_id for s in grid_plan(self.episodes_per_cell)], "train", "--data.episodes_per_cell")
         check_init_states([s.init_state_id for s in self._healthy_plan()], "train", "--data.healthy_per_task")
+        require(self.random_episodes >= 0, f"--data.random_episodes must be >= 0, got {self.random_episodes}")
 
     def _healthy_plan(self) -> list[EpisodeSpec]:
         return healthy_plan(self.healthy_per_task, first_init_state=20)
 
+    def random_specs(self) -> list[EpisodeSpec]:
+        """The random episodes, from the training split."""
+        return random_plan(self.random_episodes, self.health, TRAIN_INIT_STATES, seed=self.random_seed) if self.random_episodes else []
+
     def clean_plan(self) -> list[EpisodeSpec]:
-        """Every task x joint x paper level, plus the healthy episodes (what DAgger rounds replay)."""
-        return grid_plan(self.episodes_per_cell) + self._healthy_plan()
+        """Every task x joint x paper level, the healthy episodes and the random ones (what DAgger rounds replay)."""
+        return grid_plan(self.episodes_per_cell) + self._healthy_plan() + self.random_specs()
 
     def plan(self) -> list[EpisodeSpec]:
         """The clean plan, and with ``execution_noise`` each of its episodes once more with that DART noise."""

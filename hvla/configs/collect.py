@@ -3,8 +3,7 @@
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
-from hvla.configs import require
+from hvla.configs import RandomPlanHealth, require
 from hvla.data.collection import (
     EpisodeSpec,
     grid_plan,
@@ -14,7 +13,7 @@ from hvla.data.collection import (
     with_execution_noise,
 )
 from hvla.data.configuration import RecordingConfig
-from hvla.envs import EnvBackend, HealthDistribution
+from hvla.envs import EnvBackend
 from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
 
 
@@ -24,21 +23,6 @@ class CollectRecordingConfig(RecordingConfig):
 
     # The dataset directory.
     root: Path = Path("outputs/data/expert_paper")
-
-
-@dataclass(frozen=True)
-class RandomPlanHealth(HealthDistribution):
-    """The random plan's health draws (``hvla.envs.HealthDistribution``; every field is a flag, e.g.
-    ``--health.num_degraded "[1, 2, 3]" --health.onset_probability 0.3``)."""
-
-    # Share of fully healthy episodes.
-    healthy_probability: float = 0.1
-    # The possible numbers of degraded joints (drawn uniformly unless num_degraded_probabilities is set).
-    num_degraded: int | tuple[int, ...] = 1
-    # The weakness range (continuous) or levels w = 1 - h.
-    weakness: tuple[float, ...] = (0.2, 0.95)
-    # Draw each weakness uniformly in [weakness[0], weakness[1]].
-    continuous: bool = True
 
 
 @dataclass

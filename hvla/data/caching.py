@@ -5,10 +5,14 @@ expert version for recorded data, the same weights for a policy's rollouts or ev
 Checkpoints are identified by :func:`checkpoint_id`.
 """
 
+import dataclasses
 import hashlib
+import json
+from collections.abc import Sequence
 from pathlib import Path
 
 from hvla.agents.expert import expert_version
+from hvla.data.collection import EpisodeSpec
 
 DATA_CACHE = Path("outputs/data")
 EVAL_CACHE = Path("outputs/eval")
@@ -32,12 +36,20 @@ def healthy_data_root(clean_per_task: int, noisy_per_task: int, noise: float) ->
 
 
 def finetune_data_root(
-    episodes_per_cell: int, healthy_per_task: int, execution_noise: float = 0.0, policy_first: Path | None = None
+    episodes_per_cell: int,
+    healthy_per_task: int,
+    execution_noise: float = 0.0,
+    policy_first: Path | None = None,
+    random_specs: Sequence[EpisodeSpec] = (),
 ) -> Path:
-    """The fine-tuning data: one directory per plan and expert version (and per base, for policy-first data)."""
+    """The fine-tuning data: one directory per plan and expert version (and per base, for policy-first data);
+    ``random_specs`` (a random plan's episodes) are named by their count and a hash of the specs."""
     name = f"finetune_expert{expert_version()}"
     if (episodes_per_cell, healthy_per_task) != (1, 5):
         name += f"_{episodes_per_cell}per_cell_{healthy_per_task}healthy"
+    if random_specs:
+        specs = json.dumps([dataclasses.asdict(spec) for spec in random_specs]).encode()
+        name += f"_random{len(random_specs)}_{hashlib.sha256(specs).hexdigest()[:8]}"
     if execution_noise:
         name += f"_dart{execution_noise:g}"
     if policy_first is not None:

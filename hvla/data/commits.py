@@ -27,6 +27,9 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 from lerobot.datasets.utils import INFO_PATH
+
+from hvla.io import sync_directory, write_atomically
+
 #: The recording log: one JSON line per finished (saved or discarded) episode.
 LOG_NAME = "collection_log.jsonl"
 COMMIT_NAME = "hvla_commit.json"
@@ -70,7 +73,7 @@ def recording_lock(root: Path) -> Iterator[None]:
 
 def mark_dirty(root: Path) -> None:
     """Say that the dataset is about to change past its last commit."""
-    _write_durably(root / DIRTY_NAME, b"")
+    write_atomically(root / DIRTY_NAME, b"")
 
 
 def write_commit(root: Path) -> None:
@@ -83,9 +86,9 @@ def write_commit(root: Path) -> None:
         },
         "log_bytes": (root / LOG_NAME).stat().st_size if (root / LOG_NAME).is_file() else 0,
     }
-    _write_durably(root / COMMIT_NAME, json.dumps(commit).encode())
+    write_atomically(root / COMMIT_NAME, json.dumps(commit).encode())
     (root / DIRTY_NAME).unlink(missing_ok=True)
-    _fsync_folder(root)
+    sync_directory(root)
 
 
 def is_committed(root: Path) -> bool:
@@ -122,12 +125,12 @@ def recover(root: Path) -> None:
             if content is None:
                 (root / name).unlink(missing_ok=True)
             else:
-                _write_durably(root / name, base64.b64decode(content))
+                write_atomically(root / name, base64.b64decode(content))
         shutil.rmtree(root / "images", ignore_errors=True)
         if (root / LOG_NAME).is_file():
             os.truncate(root / LOG_NAME, commit["log_bytes"])
         (root / DIRTY_NAME).unlink()
-        _fsync_folder(root)
+        sync_directory(root)
 
 
 def committed_log(root: Path) -> list[dict]:
@@ -170,21 +173,3 @@ def check_finalized(root: Path) -> None:
 
 def _appended_files(root: Path) -> list[Path]:
     return [path for folder in _APPENDED_FOLDERS for path in (root / folder).rglob("*") if path.is_file()]
-
-
-def _write_durably(path: Path, content: bytes) -> None:
-    """Replace ``path`` with ``content`` atomically: readers see the old or the new bytes, never a mix."""
-    partial = path.with_name(path.name + ".partial")
-    with open(partial, "wb") as handle:
-        handle.write(content)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(partial, path)
-
-
-def _fsync_folder(folder: Path) -> None:
-    descriptor = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)

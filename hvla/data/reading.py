@@ -8,9 +8,9 @@ from typing import Any
 import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as pa_ds
+import torch
 from lerobot.datasets import LeRobotDataset, video_utils
 from lerobot.datasets.io_utils import load_info, load_tasks
-import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
 from tensordict import NonTensorStack, TensorDict
 from torch.utils.data import DataLoader

@@ -116,7 +116,7 @@ def physics_ok(data: mujoco.MjData) -> bool:
     counts = data.warning.number
     bad = [name for name, index in _BLOW_UP_WARNINGS.items() if counts[index] > 0]
     if bad or not np.all(np.isfinite(data.qpos)):
-        warnings.warn(f"physics blew up (warnings: {bad or 'NaN state'}); the episode is truncated", RuntimeWarning)
+        warnings.warn(f"physics blew up (warnings: {bad or 'NaN state'}); the episode is truncated", RuntimeWarning, stacklevel=2)
         return False
     return True
 

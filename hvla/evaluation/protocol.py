@@ -7,9 +7,9 @@ turns the records into the paper's tables (markdown and LaTeX), a per-cell summa
 Wilson intervals and the heatmaps.
 """
 
+import dataclasses
 import time
 from collections.abc import Collection, Sequence
-import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 

@@ -17,12 +17,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
+from hvla.agents.episodes import play
 from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset
 from hvla.evaluation.agents import Agent
 from hvla.evaluation.grid import EvalEpisode
 from hvla.evaluation.records import EpisodeRecord
 from hvla.keys import CAMERAS, image_key
-from hvla.agents.episodes import play
 
 #: Control rate of the env (frames per second of the videos).
 CONTROL_HZ = 20

@@ -2,8 +2,8 @@
 ``HealthConditionedVLA`` policy that composes them as TensorDictModules."""
 
 from hvla.modules.action_head import BridgeAttentionActionHead, BridgeAttentionBlock, RotaryEmbedding
-from hvla.modules.chunking import ChunkedPolicy
 from hvla.modules.backbones import CompactVLBackbone, HashingTokenizer, PatchEncoder, Qwen2VLABackbone
+from hvla.modules.chunking import ChunkedPolicy
 from hvla.modules.configs import (
     ActionHeadConfig,
     CompactBackboneConfig,

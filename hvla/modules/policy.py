@@ -31,7 +31,6 @@ dataset batch overwrites that batch's ("vla_action", "chunk"): read the target f
 import hashlib
 import json
 import os
-import uuid
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -43,6 +42,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 
+from hvla.io import file_digest, write_atomically
 from hvla.keys import ACTION_CHUNK_KEY, CAMERAS, HEALTH_KEY, INSTRUCTION_KEY, STATE_KEY, image_key
 from hvla.modules.action_head import BridgeAttentionActionHead
 from hvla.modules.augmentation import ImageAugmentation
@@ -202,14 +202,14 @@ class HealthConditionedVLA(TensorDictSequential):
         data = save(tensors)
         digest = hashlib.sha256(data).hexdigest()
         weights_file = f"model-{digest[:DIGEST_LENGTH]}.safetensors"
-        _write_atomically(directory / weights_file, data)
+        write_atomically(directory / weights_file, data)
         manifest = {
             "format_version": FORMAT_VERSION,
             "weights_file": weights_file,
             "weights_sha256": digest,
             "config": self.config.to_dict(),
         }
-        _write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
+        write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
         for stale in directory.glob("model-*.safetensors"):
             if stale.name != weights_file:
                 stale.unlink(missing_ok=True)
@@ -293,7 +293,7 @@ def weights_digest(directory: str | os.PathLike) -> str:
     manifest = _read_manifest(directory)
     if "weights_sha256" in manifest:
         return str(manifest["weights_sha256"])[:DIGEST_LENGTH]
-    return hashlib.sha256(_weights_path(manifest, directory).read_bytes()).hexdigest()[:DIGEST_LENGTH]
+    return file_digest(_weights_path(manifest, directory))[:DIGEST_LENGTH]
 
 
 def read_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
@@ -345,28 +345,3 @@ def _weights_path(manifest: dict[str, Any], directory: Path) -> Path:
     if not isinstance(name, str) or Path(name).name != name or not name.endswith(".safetensors"):
         raise ValueError(f"{directory / CONFIG_FILE}: weights_file {name!r} is not a .safetensors file name in {directory}")
     return directory / name
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temp sibling (mode 0666 less the umask), flush it to disk, rename it onto
-    ``path`` and flush the directory entry."""
-    temp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        descriptor = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        with os.fdopen(descriptor, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temp, path)
-    finally:
-        temp.unlink(missing_ok=True)
-    sync_directory(path.parent)
-
-
-def sync_directory(directory: Path) -> None:
-    """Flush a directory's entries (renames, new files) to disk."""
-    descriptor = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)

@@ -10,7 +10,6 @@ damaged latest checkpoint (or a garbled ``latest``) falls back to the previous o
 warning, and when none is intact the error names each damaged file.
 """
 
-import hashlib
 import json
 import os
 import pickle
@@ -25,8 +24,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load, save_file
 from torch import nn
 
+from hvla.io import file_digest, sync_directory
 from hvla.modules import HealthConditionedVLA, read_checkpoint
-from hvla.modules.policy import sync_directory
 
 TRAINER_STATE = "trainer_state.pt"
 CHECKSUMS = "checksums.json"
@@ -47,7 +46,7 @@ def publish_checkpoint(output_dir: Path, name: str, write: Callable[[Path], None
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     write(staging)
-    checksums = {path.name: _file_digest(path) for path in sorted(staging.iterdir()) if path.is_file()}
+    checksums = {path.name: file_digest(path) for path in sorted(staging.iterdir()) if path.is_file()}
     (staging / CHECKSUMS).write_text(json.dumps(checksums, indent=2))
     for path in staging.iterdir():
         _sync_file(path)
@@ -180,7 +179,7 @@ def _read_verified(
         path = checkpoint / filename
         if not path.is_file():
             raise CorruptCheckpointError(f"{path} is missing")
-        if _file_digest(path) != digest:
+        if file_digest(path) != digest:
             raise CorruptCheckpointError(f"{path} does not match its checksum in {CHECKSUMS} (truncated or altered)")
     try:
         state = torch.load(checkpoint / TRAINER_STATE, weights_only=False)
@@ -189,14 +188,6 @@ def _read_verified(
     except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError, SafetensorError) as err:
         raise CorruptCheckpointError(f"{checkpoint} is unreadable: {err}") from err
     return state, policy_weights, module_weights
-
-
-def _file_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _sync_file(path: Path) -> None:
