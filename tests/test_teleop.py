@@ -1,7 +1,6 @@
 """Teleoperation (hvla.agents.teleop): whole sessions driven by synthetic pygame events, headless."""
 
 import os
-import re
 
 os.environ["SDL_VIDEODRIVER"] = "dummy"  # headless: set before pygame opens a window
 
@@ -11,12 +10,19 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from hvla.agents.teleop import Command, Phase, TeleopInput, TeleopSession, key_map_text, parse_args, run_teleop
+from hvla.agents.teleop import Command, Phase, TeleopInput, TeleopSession, key_map_text, run_teleop
+from hvla.configs import parse_config
+from hvla.configs.teleop import TeleopRecipeConfig
 from hvla.data import DEFAULT_REPO_ID, SEVERAL_JOINTS, EpisodeWriter, RecordingConfig, read_episode_metadata
 from hvla.envs import ArmSim, DegradedArmEnv, SimConfig
 
 N, SAVE, DISCARD, QUIT = pygame.K_n, pygame.K_RETURN, pygame.K_BACKSPACE, pygame.K_ESCAPE
 OPEN, CLOSE = -1.0, 1.0
+
+
+def parse_args(argv: list[str]):
+    """The recipe's command line, as the library's session settings."""
+    return parse_config(TeleopRecipeConfig, argv).session()
 
 
 def press(key: int) -> pygame.event.Event:
@@ -74,7 +80,7 @@ def test_session_saves_one_teleop_episode_with_the_inputs_as_actions(tmp_path, c
         [press(DISCARD)],
         [press(QUIT)],
     ]
-    config = parse_args(["--root", str(root), "--task", "2", "--init-state", "5", "--joint", "3", "--weakness", "0.5"])
+    config = parse_args(["--root", str(root), "--task", "2", "--init_state", "5", "--joint", "3", "--weakness", "0.5"])
     run_teleop(config, poll_events=ScriptedTicks(ticks))
 
     printed = capsys.readouterr().out
@@ -104,7 +110,7 @@ def test_session_saves_one_teleop_episode_with_the_inputs_as_actions(tmp_path, c
 def test_interrupted_session_keeps_saved_episodes_and_moves_on_through_init_states(tmp_path):
     root = tmp_path / "teleop"
     episode = [[press(N)], [motion(50, 0)], [press(SAVE)]]
-    config = parse_args(["--root", str(root), "--init-state", "49", "--health", "1,1,0.7,1,1,0.3,1"])
+    config = parse_args(["--root", str(root), "--init_state", "49", "--health", "[1, 1, 0.7, 1, 1, 0.3, 1]"])
     with pytest.raises(KeyboardInterrupt):
         run_teleop(config, poll_events=ScriptedTicks([*episode, *episode, [press(N)], [motion(5, 5)]], True))
 
@@ -166,19 +172,14 @@ def test_input_clips_motion_and_holds_keys_until_released_or_focus_lost():
 @pytest.mark.parametrize(
     ("health", "message"),
     [
-        ("1,0.5,1", r"shape \(7,\)"),
-        ("1,1,1,1,1,1,1.5", r"must lie in \[0, 1\].*J6"),
-        ("1,-0.2,1,1,1,1,1", r"must lie in \[0, 1\].*J1"),
-        ("1,half,1,1,1,1,1", "7 comma-separated numbers"),
+        ("[1, 0.5, 1]", r"shape \(7,\)"),
+        ("[1, 1, 1, 1, 1, 1, 1.5]", r"must lie in \[0, 1\].*J6"),
+        ("[1, -0.2, 1, 1, 1, 1, 1]", r"must lie in \[0, 1\].*J1"),
     ],
 )
-def test_bad_health_is_a_usage_error_naming_the_problem(health, message, capsys):
-    with pytest.raises(SystemExit) as exit_info:
+def test_bad_health_is_an_error_naming_the_problem(health, message):
+    with pytest.raises(SystemExit, match=message):
         parse_args(["--root", "data", "--health", health])
-    assert exit_info.value.code == 2
-    error = capsys.readouterr().err
-    assert "argument --health" in error
-    assert re.search(message, error)
 
 
 def test_health_is_given_one_way():

@@ -19,7 +19,6 @@ Quitting (Esc, closing the window) discards an unsaved episode; Ctrl-C too, and 
 finalized on the way out, still opens.
 """
 
-import argparse
 import os
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -34,8 +33,8 @@ from torchrl.envs.utils import step_mdp
 
 from hvla.data import EpisodeWriter, RecordingConfig, Source
 from hvla.data.collection import EpisodeSpec
-from hvla.envs import INIT_STATES_PER_TASK, NUM_TASKS, ArmSim, DegradedArmEnv
-from hvla.health import NUM_JOINTS, health_from_weakness, validate_health
+from hvla.envs import INIT_STATES_PER_TASK, ArmSim, DegradedArmEnv
+from hvla.health import NUM_JOINTS, validate_health
 from hvla.keys import ACTION_DIM, ACTION_KEY, CAMERAS, INSTRUCTION_KEY, image_key
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # keep the key map the first thing printed
@@ -353,63 +352,3 @@ def _apply_commands(session: TeleopSession, controls: TeleopInput, events: Itera
         if command is not None:
             print(session.notice, flush=True)
     return True
-
-
-def parse_health(text: str) -> np.ndarray:
-    """``--health`` value: 7 comma-separated numbers in [0, 1], J0 first."""
-    try:
-        values = [float(value) for value in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected {NUM_JOINTS} comma-separated numbers in [0, 1] (J0..J6, 1 healthy, 0 locked), got {text!r}"
-        ) from None
-    try:
-        return validate_health(values)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def parse_args(argv: Sequence[str] | None = None) -> TeleopConfig:
-    """The command line of ``recipes/teleop.py``; exits with a usage error on bad input."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, required=True, help="dataset directory (created or appended to)")
-    parser.add_argument("--task", type=int, default=0, choices=range(NUM_TASKS), metavar=f"0..{NUM_TASKS - 1}")
-    parser.add_argument(
-        "--init-state", type=int, default=0, choices=range(INIT_STATES_PER_TASK),
-        metavar=f"0..{INIT_STATES_PER_TASK - 1}", help="init state of the first episode (each save moves on by one)",
-    )  # fmt: skip
-    parser.add_argument("--health", type=parse_health, help="health vector, e.g. 1,0.5,1,1,1,1,1 (default healthy)")
-    parser.add_argument("--joint", type=int, help="the one degraded joint 0..6 (with --weakness)")
-    parser.add_argument("--weakness", type=float, help="the paper's w = 1 - h of --joint")
-    parser.add_argument("--image-size", type=int, default=128, help="camera resolution (the paper: 256)")
-    parser.add_argument(
-        "--mouse-sensitivity", type=float, default=MOUSE_SENSITIVITY, help="action units per pixel per tick"
-    )
-    args = parser.parse_args(argv)
-    if args.health is not None and (args.joint is not None or args.weakness is not None):
-        parser.error("give either --health or --joint with --weakness, not both")
-    if (args.joint is None) != (args.weakness is None):
-        parser.error("--joint and --weakness go together")
-    health = np.ones(NUM_JOINTS) if args.health is None else args.health
-    if args.joint is not None:
-        try:
-            health = health_from_weakness(args.joint, args.weakness)
-        except ValueError as err:
-            parser.error(str(err))
-    return TeleopConfig(
-        root=args.root,
-        task_id=args.task,
-        init_state_id=args.init_state,
-        health=health,
-        image_size=args.image_size,
-        mouse_sensitivity=args.mouse_sensitivity,
-    )
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """Entry point: parse the command line and teleoperate; Ctrl-C ends the session cleanly."""
-    config = parse_args(argv)
-    try:
-        run_teleop(config)
-    except KeyboardInterrupt:
-        print(f"interrupted: any unsaved episode is discarded; the dataset at {config.root} is finalized")
