@@ -67,7 +67,8 @@ def main(config: BCFinetuneConfig) -> None:
         finetune_data_root(config.data.episodes_per_cell, config.data.healthy_per_task, config.data.execution_noise,
                            config.base if config.data.policy_first else None, config.data.random_specs()),
         config.data.plan(),
-        PolicyFirstEpisodes(config.base) if config.data.policy_first else ExpertEpisodes(),
+        PolicyFirstEpisodes(config.base, device=config.train.device, precision=config.train.precision)
+        if config.data.policy_first else ExpertEpisodes(),
         workers=config.workers,
     )
     dataset = open_training_dataset(data)

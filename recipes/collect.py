@@ -31,7 +31,7 @@ def main(config: CollectConfig) -> None:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     image_size = config.recording.image_size[0]
     if config.policy is not None:
-        factory, source = PolicyEpisodes(config.policy, image_size, config.env), Source.POLICY
+        factory, source = PolicyEpisodes(config.policy, image_size, config.env, config.device, config.precision), Source.POLICY
     else:
         factory, source = ExpertEpisodes(not config.health_blind, image_size, backend=config.env), Source.SCRIPTED
     plan = config.build_plan()

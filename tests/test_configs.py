@@ -57,6 +57,7 @@ FLAG_MATRIX = [
     (EvaluateConfig, ["--expert", "[aware]", "--submitit_option", "[partition]"], "--submitit_option"),
     (EvaluateConfig, [], "nothing to evaluate"),
     (EvaluateConfig, ["--expert", "[aware]", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),
+    (CollectConfig, ["--policy", "checkpoints/base", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),
     (EvaluateConfig, ["--expert", "[aware]", "--precision", "fp16"], "--precision must be one of"),
     (BCFinetuneConfig, ["--train.device", "cuda:x"], "--train.device must be"),
     (BCFinetuneConfig, ["--train.precision", "fp16"], "--train.precision must be one of"),

@@ -20,6 +20,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
+from hvla.devices import OnDevice
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise, FailureOnset
 from hvla.keys import ACTION_KEY, CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
@@ -83,17 +84,24 @@ class ExpertEpisodes:
 
 @dataclass(frozen=True)
 class PolicyEpisodes:
-    """Episodes of a ``HealthConditionedVLA`` checkpoint, its chunks executed open-loop."""
+    """Episodes of a ``HealthConditionedVLA`` checkpoint, its chunks executed open-loop; the policy
+    runs on ``device`` at ``precision`` (``hvla.devices.OnDevice``), the env on the CPU."""
 
     checkpoint: Path
     image_size: int = 128
     backend: EnvBackend = EnvBackend()
+    device: str = "cpu"
+    precision: str = "fp32"
 
     def __call__(self):
         torch.set_num_threads(1)
         env = TransformedEnv(self.backend.make_env(image_size=self.image_size), InitTracker())
-        policy = ChunkedPolicy(HealthConditionedVLA.from_pretrained(self.checkpoint).eval())
+        policy = ChunkedPolicy(_load_on_device(self.checkpoint, self.device, self.precision))
         return lambda start: play(env, policy, start)
+
+
+def _load_on_device(checkpoint: Path, device: str, precision: str) -> OnDevice:
+    return OnDevice(HealthConditionedVLA.from_pretrained(checkpoint).eval(), device, precision)
 
 
 @dataclass(frozen=True)
@@ -112,9 +120,11 @@ class PolicyFirstEpisodes:
     image_size: int = 128
     backend: EnvBackend = EnvBackend()
     fallback: Callable[[], Callable[[EpisodeStart], TensorDictBase]] | None = None
+    device: str = "cpu"
+    precision: str = "fp32"
 
     def __call__(self):
-        play_policy = PolicyEpisodes(self.checkpoint, self.image_size, self.backend)()
+        play_policy = PolicyEpisodes(self.checkpoint, self.image_size, self.backend, self.device, self.precision)()
         fallback = self.fallback or ExpertEpisodes(image_size=self.image_size, backend=self.backend)
         play_fallback = fallback()
 
@@ -151,6 +161,8 @@ class ExpertLabelledEpisodes:
     health_aware: bool = True
     image_size: int = 128
     backend: EnvBackend = EnvBackend()
+    device: str = "cpu"
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.expert_share <= 1.0:
@@ -159,10 +171,10 @@ class ExpertLabelledEpisodes:
     def __call__(self):
         torch.set_num_threads(1)
         env = TransformedEnv(self.backend.make_env(image_size=self.image_size), InitTracker())
-        model = HealthConditionedVLA.from_pretrained(self.checkpoint).eval()
+        model = _load_on_device(self.checkpoint, self.device, self.precision)
         driver = _LabelledDriver(
             ChunkedPolicy(model), ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware)),
-            model.config.head.chunk_size, self.expert_share,
+            model.module.config.head.chunk_size, self.expert_share,
         )
 
         def run(start: EpisodeStart) -> TensorDictBase:

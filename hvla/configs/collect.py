@@ -13,6 +13,7 @@ from hvla.data.collection import (
     with_execution_noise,
 )
 from hvla.data.configuration import RecordingConfig
+from hvla.devices import check_device_flags
 from hvla.envs import EnvBackend
 from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
 
@@ -43,6 +44,9 @@ class CollectConfig:
     seed: int = 0
     # Record a checkpoint's rollouts instead of the expert's.
     policy: Path | None = None
+    # --policy only: where it runs (auto, cpu, cuda, cuda:<i>, mps) and at which precision (fp32, bf16).
+    device: str = "auto"
+    precision: str = "fp32"
     # The expert ignores health when planning.
     health_blind: bool = False
     # Expert only: DART noise std on the executed actions (action units); the recorded actions stay the expert's.
@@ -61,6 +65,7 @@ class CollectConfig:
         require(self.policy is None or not self.execution_noise,
                 "--execution_noise perturbs the scripted expert's execution; it does not apply to --policy")
         require(self.policy is None or (self.policy / "config.json").is_file(), f"--policy {self.policy}: no checkpoint there")
+        check_device_flags(self.device, self.precision, "")
         height, width = self.recording.image_size
         require(height == width, f"--recording.image_size must be square, got {list(self.recording.image_size)}")
         flag = {"grid": "--episodes_per_cell", "healthy": "--episodes_per_task"}.get(self.plan, "--plan")

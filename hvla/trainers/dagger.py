@@ -104,8 +104,9 @@ def dagger(
     datasets = [open_training_dataset(data)]
     result = first
     for round_index in range(1, config.rounds + 1):
-        labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share)
-        episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled) if config.policy_first else labelled
+        on_device = {"device": train_config.device, "precision": train_config.precision}  # the driving model's inference
+        labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share, **on_device)
+        episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **on_device) if config.policy_first else labelled
         root = expert_labelled_data_root(data, result.model_dir, config.expert_share, config.policy_first)
         datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers)))
         print(describe_action_range(base_model, datasets[-1], str(root)))
