@@ -17,7 +17,7 @@ from hvla.data.caching import (
     finetune_data_root,
 )
 from hvla.evaluation.stats import DEGRADED_POOL, differences_beyond_noise
-from hvla.modules import PAPER_TRAINABLE_GROUPS
+from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.trainers import RefineConfig, TrainConfig, export_model
 
 PRESETS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
@@ -66,6 +66,13 @@ def test_train_presets_are_the_paper_and_cpu_settings():
     assert finetune.train == BCFinetuneConfig().train
     pretrain = parse_config(PretrainConfig, ["--train", f"include {PRESETS / 'train/cpu_pretrain.yaml'}"])
     assert pretrain.train == PretrainConfig().train and pretrain.train.steps == 3000
+
+
+def test_rl_refine_starts_from_the_shipped_health_conditioned_model():
+    config = parse_config(RLRefineConfig, [])
+    assert config.checkpoint.parent == SHIPPED_BASE.parent and config.checkpoint.name == "health_residual_dagger"
+    model = HealthConditionedVLA.from_pretrained(config.checkpoint)
+    assert model.config.use_health and model.config.health_residual
 
 
 def test_rl_refine_tiny_preset_is_refine_config_tiny(tmp_path):

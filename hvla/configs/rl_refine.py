@@ -10,8 +10,8 @@ from hvla.health import NUM_JOINTS
 from hvla.modules import PAPER_TRAINABLE_GROUPS
 from hvla.trainers.rl import RefineConfig
 
-#: The final model of ``recipes/bc_finetune.py`` on its defaults (after its two DAgger rounds).
-BC_CHECKPOINT = Path("outputs/finetune/dagger_round_2/model")
+#: The shipped health-conditioned model: ``recipes/bc_finetune.py`` on its defaults (docs/results.md).
+BC_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "health_residual_dagger"
 
 
 @dataclass
