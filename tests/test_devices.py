@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
+from test_rl import IMAGE, TINY
 from transformers import AutoConfig, AutoModel, PreTrainedTokenizerFast, Qwen2Config
 
 from hvla.agents.episodes import ExpertEpisodes
@@ -20,7 +21,6 @@ from hvla.modules import (
     NORMALIZED_CHUNK_KEY,
     ActionHeadConfig,
     ChunkedPolicy,
-    CompactBackboneConfig,
     HealthConditionedVLA,
     HealthVLAConfig,
 )
@@ -30,12 +30,6 @@ from hvla.modules.rl_heads import ChunkGaussian
 from hvla.trainers import TRAINER_STATE, RefineConfig, TrainConfig, latest_checkpoint, train
 from hvla.trainers.rl import RLHeads
 
-IMAGE = 32
-TINY = HealthVLAConfig(
-    backbone=CompactBackboneConfig(width=32, num_layers=1, num_heads=2, image_size=IMAGE, patch_size=8, num_action_queries=4),
-    head=ActionHeadConfig(width=32, num_blocks=1, num_heads=2),
-    health_hidden_dim=16,
-)
 CPU = torch.device("cpu")
 NO_ACCELERATOR = not torch.cuda.is_available() and not torch.backends.mps.is_available()
 
