@@ -9,6 +9,7 @@ import torch
 from test_training import CONFIG, _base, _weights, dataset_root  # noqa: F401 (a fixture)
 
 from hvla.data import open_training_dataset
+from hvla.modules.policy import read_checkpoint
 from hvla.trainers import TRAINER_STATE, TrainConfig, train
 from hvla.trainers.checkpointing import CorruptCheckpointError, latest_checkpoint, load_checkpoint
 
@@ -94,3 +95,14 @@ def test_a_run_resumed_after_a_fallback_ends_as_an_undamaged_one(dataset_root, t
     for name, value in undamaged.items():
         torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=name)
     assert load_checkpoint(out, _base(dataset_root))["step"] == STEPS  # the damaged one was replaced
+
+
+SHIPPED = sorted(path for path in (Path(__file__).parents[1] / "checkpoints").iterdir() if path.is_dir())
+
+
+@pytest.mark.parametrize("shipped", SHIPPED, ids=lambda path: path.name)
+def test_shipped_checkpoints_record_and_match_their_weights_hash(shipped):
+    """A shipped model is verified on every load: its manifest names the weights' SHA-256 and its file."""
+    manifest, _, digest = read_checkpoint(shipped)
+    assert "weights_sha256" in manifest, f"{shipped} records no weights_sha256: re-save it with save_pretrained"
+    assert manifest["weights_file"] == f"model-{digest}.safetensors"
