@@ -20,7 +20,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import datasets
 import torch
-from tensordict import NonTensorData, TensorDict
+from tensordict import TensorDict
 
 from hvla.data import (
     EpisodeMetadata,
@@ -30,31 +30,7 @@ from hvla.data import (
     make_dataloader,
     open_training_dataset,
 )
-
-
-def synthetic_rollout(length: int, size: int, seed: int) -> TensorDict:
-    generator = torch.Generator().manual_seed(seed)
-    y, x = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
-    steps = torch.arange(length).view(-1, 1, 1, 1)
-    images = (128 + 100 * torch.sin((x + y) / 9 + steps / 4 + torch.arange(3).view(1, 3, 1, 1))).to(
-        torch.uint8
-    )
-    rollout = TensorDict(
-        {
-            ("observation", "image", "agentview"): images,
-            ("observation", "image", "wrist"): images.flip(-1).contiguous(),
-            ("observation", "state"): torch.randn(length, 8, generator=generator),
-            ("observation", "health"): torch.ones(length, 7),
-            ("observation", "joint_pos"): torch.randn(length, 7, generator=generator),
-            ("observation", "joint_vel"): torch.randn(length, 7, generator=generator),
-            "action": torch.rand(length, 7, generator=generator) * 2 - 1,
-            ("next", "success"): torch.ones(length, 1, dtype=torch.bool),
-            ("next", "done"): torch.zeros(length, 1, dtype=torch.bool),
-        },
-        batch_size=[length],
-    )
-    rollout["language_instruction"] = NonTensorData("put the bowl on the plate", batch_size=[length])
-    return rollout
+from hvla.data.synthetic import synthetic_rollout
 
 
 def time_writing(root: Path, rollouts: list[TensorDict], size: int, use_videos: bool) -> float:

@@ -25,7 +25,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict import TensorDictBase
+
+from hvla.data.synthetic import synthetic_rollout
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE, LENGTH = 32, 6
@@ -38,28 +40,12 @@ class SyntheticEpisodes:
     """An episode runner factory whose rollouts are a pure function of the spec (no simulation)."""
 
     def __call__(self):
-        return synthetic_rollout
+        return spec_rollout
 
 
-def synthetic_rollout(spec) -> TensorDictBase:
-    generator = torch.Generator().manual_seed(spec.seed)
-    images = torch.randint(0, 255, (LENGTH, 3, SIZE, SIZE), dtype=torch.uint8, generator=generator)
-    rollout = TensorDict(
-        {
-            ("observation", "image", "agentview"): images,
-            ("observation", "image", "wrist"): images.flip(-1).contiguous(),
-            ("observation", "state"): torch.randn(LENGTH, 8, generator=generator),
-            ("observation", "health"): torch.tensor(spec.health, dtype=torch.float32).expand(LENGTH, 7).clone(),
-            ("observation", "joint_pos"): torch.randn(LENGTH, 7, generator=generator),
-            ("observation", "joint_vel"): torch.randn(LENGTH, 7, generator=generator),
-            "action": torch.rand(LENGTH, 7, generator=generator) * 2 - 1,
-            ("next", "success"): torch.ones(LENGTH, 1, dtype=torch.bool),
-            ("next", "done"): torch.zeros(LENGTH, 1, dtype=torch.bool),
-        },
-        batch_size=[LENGTH],
-    )
-    rollout["language_instruction"] = NonTensorData("put the bowl on the plate", batch_size=[LENGTH])
-    return rollout
+def spec_rollout(spec) -> TensorDictBase:
+    """The synthetic rollout of a plan's spec: a pure function of its seed and health."""
+    return synthetic_rollout(LENGTH, SIZE, spec.seed, health=spec.health)
 
 
 def plan(episodes: int):
@@ -91,9 +77,9 @@ def _arm(kill: str, count: int) -> None:
         add_frame = LeRobotDataset.add_frame
         LeRobotDataset.add_frame = lambda self, frame: (trip(), add_frame(self, frame))[1]
     elif kill == "between":
-        global synthetic_rollout
-        play = synthetic_rollout
-        synthetic_rollout = lambda spec: (trip(), play(spec))[1]  # noqa: E731
+        global spec_rollout
+        play = spec_rollout
+        spec_rollout = lambda spec: (trip(), play(spec))[1]  # noqa: E731
     elif kill == "finalize":
 
         def finalize(self) -> None:
@@ -200,7 +186,7 @@ def check_logged_episodes(root: Path) -> tuple[int, int]:
             continue
         first = int(plain.meta.episodes[index]["dataset_from_index"])
         last = int(plain.meta.episodes[index]["dataset_to_index"]) - 1
-        expected = synthetic_rollout(spec)["action"]
+        expected = spec_rollout(spec)["action"]
         frames = [plain[first], plain[last], training[last]]
         if (
             last - first + 1 != LENGTH

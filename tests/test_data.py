@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset, aggregate_stats
-from tensordict import NonTensorData, TensorDict
+from tensordict import TensorDict
 
 from hvla.data import (
     HEALTHY,
@@ -28,40 +28,18 @@ from hvla.data import (
     read_episode_metadata,
 )
 from hvla.data.features import ACTION_EXECUTED, EXECUTED_ACTION_KEY
+from hvla.data.synthetic import synthetic_rollout
 from hvla.keys import CHUNK_SIZE
 
 SIZE = 32
 STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q99")
+J3_HALF = (1.0, 1.0, 1.0, 0.5, 1.0, 1.0, 1.0)
 TELEOP_J3 = EpisodeMetadata(task_id=4, init_state_id=7, source=Source.TELEOP, degraded_joint=3, weakness=0.5)
 
 
 def make_rollout(length: int, seed: int, success: bool = True, offset: float = 0.0) -> TensorDict:
-    """A synthetic [T] rollout in the canonical VLA schema, with smooth images that video keeps."""
-    generator = torch.Generator().manual_seed(seed)
-    y, x = torch.meshgrid(torch.arange(SIZE), torch.arange(SIZE), indexing="ij")
-    steps = torch.arange(length).view(-1, 1, 1, 1)
-    channels = torch.arange(3).view(1, 3, 1, 1)
-    images = 128 + 100 * torch.sin((x + y) / 6 + steps / 3 + channels + seed)
-    health = torch.ones(length, 7)
-    health[:, 3] = 0.5
-    rollout = TensorDict(
-        {
-            ("observation", "image", "agentview"): images.to(torch.uint8),
-            ("observation", "image", "wrist"): images.flip(-1).to(torch.uint8),
-            ("observation", "state"): torch.randn(length, 8, generator=generator) + offset,
-            ("observation", "health"): health,
-            ("observation", "joint_pos"): torch.randn(length, 7, generator=generator),
-            ("observation", "joint_vel"): torch.randn(length, 7, generator=generator),
-            "action": torch.rand(length, 7, generator=generator) * 2 - 1,
-            ("next", "success"): torch.zeros(length, 1, dtype=torch.bool),
-            ("next", "done"): torch.zeros(length, 1, dtype=torch.bool),
-        },
-        batch_size=[length],
-    )
-    rollout["next", "success"][-1] = success
-    rollout["next", "done"][-1] = True
-    rollout["language_instruction"] = NonTensorData("put the bowl on the plate", batch_size=[length])
-    return rollout
+    """A synthetic [T] rollout with J3 at 0.5 and smooth images that video keeps."""
+    return synthetic_rollout(length, SIZE, seed, health=J3_HALF, success=success, state_offset=offset)
 
 
 def record(root, rollouts, metadata=TELEOP_J3, **config) -> list[int | None]:
@@ -90,9 +68,7 @@ def test_action_chunks_are_padded_at_true_episode_ends(recorded):
             future = [step + k for k in range(CHUNK_SIZE)]
             assert item["action_is_pad"].tolist() == [t >= length for t in future]
             # LeRobot clamps padded positions to the episode's last frame: they repeat its action.
-            torch.testing.assert_close(
-                item["action"], rollout["action"][[min(t, length - 1) for t in future]]
-            )
+            torch.testing.assert_close(item["action"], rollout["action"][[min(t, length - 1) for t in future]])
             torch.testing.assert_close(item["observation.state"], rollout["observation", "state"][step])
             torch.testing.assert_close(item["observation.health"], rollout["observation", "health"][step])
             torch.testing.assert_close(item["observation.joint_pos"], rollout["observation", "joint_pos"][step])
@@ -152,9 +128,7 @@ def test_image_mode_stores_exact_pixels(tmp_path):
 def test_episode_metadata_survives_resume(tmp_path):
     root = tmp_path / "dataset"
     healthy = EpisodeMetadata(task_id=1, init_state_id=0, source=Source.POLICY)
-    several = EpisodeMetadata(
-        task_id=2, init_state_id=3, source=Source.SCRIPTED, degraded_joint=SEVERAL_JOINTS, weakness=0.7
-    )
+    several = EpisodeMetadata(task_id=2, init_state_id=3, source=Source.SCRIPTED, degraded_joint=SEVERAL_JOINTS, weakness=0.7)
     first = [make_rollout(8, seed=0), make_rollout(9, seed=1, success=False)]
     assert record(root, first[:1], TELEOP_J3) == [0]
     assert record(root, first[1:], healthy) == [1]
@@ -174,9 +148,7 @@ def test_episode_metadata_survives_resume(tmp_path):
     assert table["source"].tolist() == ["teleop", "policy", "scripted"]
     assert table["success"].tolist() == [True, False, True]
     assert table["task"].tolist() == ["put the bowl on the plate"] * 3
-    np.testing.assert_array_equal(
-        table.loc[2, "init_health"], degrading_midway["observation", "health"][0].numpy()
-    )
+    np.testing.assert_array_equal(table.loc[2, "init_health"], degrading_midway["observation", "health"][0].numpy())
 
     dataset = LeRobotDataset("hvla/local", root=root)
     last = dataset[len(dataset) - 1]
@@ -321,8 +293,7 @@ def test_invalid_episode_metadata_is_rejected(fields):
 def _exact_quantiles(rollouts, key):
     values = torch.cat([rollout[key] for rollout in rollouts]).numpy()
     return {
-        name: torch.as_tensor(np.quantile(values, q, axis=0), dtype=torch.float32)
-        for name, q in (("q01", 0.01), ("q99", 0.99))
+        name: torch.as_tensor(np.quantile(values, q, axis=0), dtype=torch.float32) for name, q in (("q01", 0.01), ("q99", 0.99))
     }
 
 
@@ -346,11 +317,7 @@ def test_stored_quantiles_are_exact_and_recomputed_after_resume(tmp_path):
     # What LeRobot stores (its aggregate of per-episode stats) is far from the true quantiles.
     episodes = pd.read_parquet(root / "meta" / "episodes")
     per_episode = [
-        {
-            "observation.state": {
-                stat: np.asarray(row[f"stats/observation.state/{stat}"]) for stat in STAT_NAMES
-            }
-        }
+        {"observation.state": {stat: np.asarray(row[f"stats/observation.state/{stat}"]) for stat in STAT_NAMES}}
         for _, row in episodes.iterrows()
     ]
     lerobot_q01 = aggregate_stats(per_episode)["observation.state"]["q01"]
@@ -368,8 +335,7 @@ def test_keep_only_successful_discards_failed_episodes(tmp_path):
     config = RecordingConfig(root, image_size=(SIZE, SIZE), keep_only_successful=True)
     with EpisodeWriter(config) as writer:
         saved = [
-            writer.add_episode(make_rollout(6, seed=i, success=i != 1), EpisodeMetadata(i, 0, Source.POLICY))
-            for i in range(3)
+            writer.add_episode(make_rollout(6, seed=i, success=i != 1), EpisodeMetadata(i, 0, Source.POLICY)) for i in range(3)
         ]
         assert writer.num_discarded == 1
     assert saved == [0, None, 1]
@@ -380,16 +346,11 @@ def test_keep_only_successful_discards_failed_episodes(tmp_path):
 
 def test_training_dataset_requires_the_health_feature(tmp_path):
     features = {
-        name: {"dtype": "float32", "shape": (size,), "names": None}
-        for name, size in [("observation.state", 8), ("action", 7)]
+        name: {"dtype": "float32", "shape": (size,), "names": None} for name, size in [("observation.state", 8), ("action", 7)]
     }
-    dataset = LeRobotDataset.create(
-        "hvla/local", fps=20, features=features, root=tmp_path / "plain", use_videos=False
-    )
+    dataset = LeRobotDataset.create("hvla/local", fps=20, features=features, root=tmp_path / "plain", use_videos=False)
     for _ in range(3):
-        dataset.add_frame(
-            {"observation.state": np.zeros(8, np.float32), "action": np.zeros(7, np.float32), "task": "t"}
-        )
+        dataset.add_frame({"observation.state": np.zeros(8, np.float32), "action": np.zeros(7, np.float32), "task": "t"})
     dataset.save_episode()
     dataset.finalize()
     with pytest.raises(ValueError, match="observation.health"):
