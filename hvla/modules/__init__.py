@@ -10,7 +10,7 @@ from hvla.modules.configs import (
     HealthVLAConfig,
     Qwen2BackboneConfig,
 )
-from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer
+from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, GripperConvention
 from hvla.modules.policy import (
     ACTION_QUERY_FEATURES_KEY,
     NORMALIZED_CHUNK_KEY,
@@ -23,6 +23,8 @@ from hvla.modules.policy import (
     weights_digest,
 )
 from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector, VisionProjector, validate_health_batch
+from hvla.modules.upstream import convert_vla_adapter
+from hvla.modules.vision import FusedViTEncoder
 
 __all__ = [
     "ACTION_QUERY_FEATURES_KEY",
@@ -34,6 +36,8 @@ __all__ = [
     "ChunkedPolicy",
     "CompactBackboneConfig",
     "CompactVLBackbone",
+    "FusedViTEncoder",
+    "GripperConvention",
     "HashingTokenizer",
     "HealthConditionedVLA",
     "HealthProjector",
@@ -51,6 +55,7 @@ __all__ = [
     "STATE_STATS_KEY",
     "TASK_FEATURES_KEY",
     "VisionProjector",
+    "convert_vla_adapter",
     "read_checkpoint",
     "validate_health_batch",
     "weights_digest",

@@ -54,6 +54,21 @@ def _flatten_batch(images: torch.Tensor) -> torch.Tensor:
     return images.reshape(-1, *images.shape[-3:])
 
 
+def unit_pixels(image: torch.Tensor, name: str, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """Camera ``name``'s image as ``dtype`` values in [0, 1] on ``device``: uint8 / 255, or a float image
+    already in [0, 1] (one outside it, e.g. 0..255, raises ValueError)."""
+    pixels = image.to(device)
+    if pixels.dtype == torch.uint8:
+        return pixels.to(dtype) / 255
+    pixels = pixels.to(dtype)
+    low, high = pixels.aminmax()
+    if not (low >= -_FLOAT_IMAGE_SLACK and high <= 1 + _FLOAT_IMAGE_SLACK):  # False for NaN too
+        raise ValueError(
+            f"{name} image: float images must lie in [0, 1] (uint8 for 0..255), got values in [{float(low):g}, {float(high):g}]"
+        )
+    return pixels
+
+
 class PatchEncoder(nn.Module):
     """ViT-style patch embedding shared by the cameras, with per-camera and per-patch embeddings.
 
@@ -64,6 +79,7 @@ class PatchEncoder(nn.Module):
     def __init__(self, image_size: int, patch_size: int, width: int) -> None:
         super().__init__()
         self.image_size = image_size
+        self.width = width
         self.proj = nn.Conv2d(3, width, kernel_size=patch_size, stride=patch_size)
         self.patch_position = nn.Parameter(0.02 * torch.randn((image_size // patch_size) ** 2, width))
         self.camera_embedding = nn.Parameter(0.02 * torch.randn(len(CAMERAS), 1, width))
@@ -75,17 +91,7 @@ class PatchEncoder(nn.Module):
                 raise ValueError(
                     f"{name} image must be [..., 3, {self.image_size}, {self.image_size}], got {tuple(image.shape)}"
                 )
-            pixels = image.to(self.proj.weight.device)
-            if pixels.dtype == torch.uint8:
-                pixels = pixels.float() / 255
-            else:
-                pixels = pixels.to(self.proj.weight.dtype)
-                low, high = pixels.aminmax()
-                if not (low >= -_FLOAT_IMAGE_SLACK and high <= 1 + _FLOAT_IMAGE_SLACK):  # False for NaN too
-                    raise ValueError(
-                        f"{name} image: float images must lie in [0, 1] (uint8 for 0..255), got values in "
-                        f"[{float(low):g}, {float(high):g}]"
-                    )
+            pixels = unit_pixels(image, name, self.proj.weight.device, self.proj.weight.dtype)
             patches = self.proj(2 * pixels - 1).flatten(2).transpose(1, 2)
             tokens.append(patches + self.patch_position + self.camera_embedding[camera])
         return torch.cat(tokens, dim=1)
@@ -127,11 +133,11 @@ class HashingTokenizer:
 
 
 def _split_layers(
-    layer_states: Sequence[torch.Tensor], num_task_tokens: int, num_queries: int, batch_shape: torch.Size
+    layer_states: Sequence[torch.Tensor], task_positions: slice, num_queries: int, batch_shape: torch.Size
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-layer [N, S, d] states -> task / action-query features [*batch, L, K, d]."""
+    """Per-layer [N, S, d] states -> task (the vision positions) / action-query (the last ones) features [*batch, L, K, d]."""
     states = torch.stack(tuple(layer_states), dim=1)
-    task = states[:, :, :num_task_tokens]
+    task = states[:, :, task_positions]
     queries = states[:, :, -num_queries:]
     return task.reshape(*batch_shape, *task.shape[1:]), queries.reshape(*batch_shape, *queries.shape[1:])
 
@@ -179,7 +185,7 @@ class CompactVLBackbone(nn.Module):
         for layer in self.layers:
             x = layer(x)
             layer_states.append(x)
-        return _split_layers(layer_states, vision.shape[1], queries.shape[1], batch_shape)
+        return _split_layers(layer_states, slice(0, vision.shape[1]), queries.shape[1], batch_shape)
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         return {
@@ -192,25 +198,17 @@ class CompactVLBackbone(nn.Module):
 class Qwen2VLABackbone(nn.Module):
     """VLA-Adapter-style backbone around a Qwen2 LLM loaded from ``config.llm_path`` (local only).
 
-    LLM input: [projected vision patches ; prompt tokens (left-padded, masked) ; 64 action
-    queries]; position ids skip padding, so an element's features do not depend on what it is
-    batched with. Causal attention (the LLM's own). The per-layer features are the LLM's hidden
-    states 1..L (the last one after the final norm, as ``transformers`` returns them).
+    LLM input: [the prompt's first ``prompt_tokens_before_vision`` tokens ; projected vision
+    patches ; the rest of the prompt (right-padded, masked) ; 64 action queries]; position ids
+    skip padding, so an element's features do not depend on what it is batched with. Causal
+    attention (the LLM's own). The per-layer features are the LLM's hidden states 1..L (the last
+    one after the final norm, as ``transformers`` returns them).
 
-    Vision: ``self.vision`` is a from-scratch ``PatchEncoder`` stand-in. With real DINOv2 +
-    SigLIP weights, replace it by a module mapping the camera list [N, 3, H, W] to patch
-    features [N, P, vision_width] (fused DINOv2-L + SigLIP-So400m: vision_width 1024 + 1152 =
-    2176, 256 patches per 224 px camera) and set ``vision_width`` so ``vision_projector``
-    (upstream's fused-projector shape) matches.
-
-    What loading a real VLA-Adapter checkpoint does and does not get from this class: the Qwen2
-    LLM weights and tokenizer load from a local ``transformers`` directory; the action-query,
-    projector and head shapes match upstream. Not provided: a key converter for upstream's files
-    (prismatic ``vision_backbone.*`` / ``projector.*`` / ``action_queries`` and the separate
-    action-head and proprio-projector state dicts), the timm DINOv2/SigLIP featurizers and their
-    preprocessing, upstream's exact prompt (BOS and trailing stop token) and its gripper
-    convention (1 open / 0 close, here -1 open / +1 close). Nothing here was compared
-    numerically against upstream outputs.
+    Vision (``config.vision_encoder``): a from-scratch ``PatchEncoder`` stand-in, or upstream's
+    fused DINOv2 + SigLIP timm ViTs (``hvla.modules.vision.FusedViTEncoder``), followed by the
+    fused-projector MLP. ``Qwen2BackboneConfig.vla_adapter`` is upstream's layout and prompt;
+    ``hvla.modules.upstream`` converts upstream's checkpoints to it. Upstream appends a stop token
+    after the queries; under causal attention it changes no feature read here, so it is left out.
     """
 
     def __init__(self, config: Qwen2BackboneConfig) -> None:
@@ -228,12 +226,46 @@ class Qwen2VLABackbone(nn.Module):
         self.tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
         if self.tokenizer.pad_token_id is None:
             raise ValueError(f"the tokenizer in {path} has no pad token")
+        self._truncated: set[str] = set()
         self.width = self.language_model.config.hidden_size
         self.num_layers = self.language_model.config.num_hidden_layers
-        self.vision = PatchEncoder(config.image_size, config.patch_size, config.vision_width)
+        self.vision = self._vision_encoder(config)
         self.vision_projector = VisionProjector(config.vision_width, self.width)
         self.action_queries = nn.Embedding(config.num_action_queries, self.width)
         nn.init.normal_(self.action_queries.weight, std=0.02)
+
+    @staticmethod
+    def _vision_encoder(config: Qwen2BackboneConfig) -> nn.Module:
+        if config.vision_encoder == "patch":
+            return PatchEncoder(config.image_size, config.patch_size, config.vision_width)
+        from hvla.modules.vision import FusedViTEncoder
+
+        encoder = FusedViTEncoder(config.timm_models, config.image_size, config.vit_overrides)
+        if (encoder.width, encoder.patch_size) != (config.vision_width, config.patch_size):
+            raise ValueError(
+                f"the fused ViTs {config.timm_models} have width {encoder.width} and patch size {encoder.patch_size}; "
+                f"the backbone config says vision_width {config.vision_width}, patch_size {config.patch_size}"
+            )
+        return encoder
+
+    def _prompts(self, instruction: Any, count: int) -> list[str]:
+        texts = instruction_strings(instruction, count)
+        if self.config.lowercase_instruction:
+            texts = [text.lower() for text in texts]
+        return [self.config.prompt_template.format(instruction=text) for text in texts]
+
+    def _tokens(self, prompts: list[str], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded prompt ids and their mask, cut to ``max_instruction_tokens`` (a warning once per prompt cut)."""
+        tokens = self.tokenizer(prompts, add_special_tokens=False, padding=True, padding_side="right", return_tensors="pt")
+        limit = self.config.max_instruction_tokens
+        for prompt, length in zip(prompts, tokens.attention_mask.sum(-1).tolist()):
+            if length > limit and prompt not in self._truncated:
+                self._truncated.add(prompt)
+                warnings.warn(
+                    f"prompt {prompt!r} has {length} tokens; the LLM reads the first {limit} (max_instruction_tokens)",
+                    stacklevel=3,
+                )
+        return tokens.input_ids[:, :limit].to(device), tokens.attention_mask[:, :limit].to(device)
 
     def forward(
         self, agentview: torch.Tensor, wrist: torch.Tensor, instruction: Any
@@ -241,30 +273,26 @@ class Qwen2VLABackbone(nn.Module):
         batch_shape = agentview.shape[:-3]
         vision = self.vision_projector(self.vision([_flatten_batch(agentview), _flatten_batch(wrist)]))
         count, device = vision.shape[0], vision.device
-        prompts = [self.config.prompt_template.format(instruction=s) for s in instruction_strings(instruction, count)]
-        tokens = self.tokenizer(
-            prompts,
-            add_special_tokens=False,
-            padding=True,
-            padding_side="left",
-            truncation=True,
-            max_length=self.config.max_instruction_tokens,
-            return_tensors="pt",
-        )
-        words = self.language_model.get_input_embeddings()(tokens.input_ids.to(device))
+        input_ids, prompt_mask = self._tokens(self._prompts(instruction, count), device)
+        head = self.config.prompt_tokens_before_vision
+        if not prompt_mask[:, :head].all():
+            raise ValueError(f"a prompt has fewer than prompt_tokens_before_vision = {head} tokens")
+        words = self.language_model.get_input_embeddings()(input_ids)
         queries = self.action_queries.weight.expand(count, -1, -1)
-        ones = tokens.attention_mask.new_ones
+        ones = prompt_mask.new_ones
+        embeddings = torch.cat([words[:, :head], vision, words[:, head:], queries], dim=1)
         mask = torch.cat(
-            [ones(count, vision.shape[1]), tokens.attention_mask, ones(count, queries.shape[1])], dim=1
-        ).to(device)
+            [prompt_mask[:, :head], ones(count, vision.shape[1]), prompt_mask[:, head:], ones(count, queries.shape[1])], dim=1
+        )
         output = self.language_model(
-            inputs_embeds=torch.cat([vision, words, queries], dim=1),
+            inputs_embeds=embeddings,
             attention_mask=mask,
             position_ids=(mask.cumsum(-1) - 1).clamp(min=0),
             output_hidden_states=True,
             use_cache=False,
         )
-        return _split_layers(output.hidden_states[1:], vision.shape[1], queries.shape[1], batch_shape)
+        task_positions = slice(head, head + vision.shape[1])
+        return _split_layers(output.hidden_states[1:], task_positions, queries.shape[1], batch_shape)
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         return {

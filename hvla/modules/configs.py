@@ -17,6 +17,15 @@ PAPER_WIDTH = 896
 PAPER_NUM_BLOCKS = 24
 #: Learnable action queries appended to the backbone input (VLA-Adapter's NUM_TOKENS).
 NUM_ACTION_QUERIES = 64
+#: Vision encoders of ``Qwen2BackboneConfig``: a from-scratch patch encoder, or upstream's fused DINOv2 + SigLIP ViTs.
+VISION_ENCODERS = ("patch", "dinosiglip")
+#: timm architectures of upstream VLA-Adapter's fused encoder (prismatic's "dinosiglip-vit-so-224px"), DINOv2 first.
+DINOSIGLIP_TIMM_MODELS = ("vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224")
+#: Upstream VLA-Adapter's inference prompt for its Qwen2.5 checkpoints (``use_minivlm``), instruction lower-cased.
+VLA_ADAPTER_PROMPT = (
+    "<|im_start|>system\nYou are Qwen, created by Alibaba Cloud. You are a helpful assistant.<|im_end|>\n"
+    "<|im_start|>user\nWhat action should the robot take to {instruction}?<|im_end|>\n<|im_start|>assistant\n"
+)
 
 
 def _check_type(value: Any, expected: Any, where: str) -> None:
@@ -116,18 +125,33 @@ class Qwen2BackboneConfig:
     """VLA-Adapter-style backbone: a Qwen2 LLM loaded from a local directory (never downloaded).
 
     ``llm_path`` must hold a ``transformers`` Qwen2 checkpoint and its tokenizer. The vision side
-    is a patch encoder of width ``vision_width`` followed by VLA-Adapter's fused-projector MLP
+    is a vision encoder of width ``vision_width`` followed by VLA-Adapter's fused-projector MLP
     to the LLM width; 224 / 14 gives 256 patches per camera, 512 task tokens, as upstream.
+    ``vla_adapter()`` gives upstream's own encoder and prompt.
     """
 
     type: ClassVar[str] = "qwen2"
     llm_path: str
     image_size: int = 224
     patch_size: int = 14
+    #: Width of the vision encoder's patch features (the fused DINOv2 + SigLIP encoder: their widths summed, 2176).
     vision_width: int = 256
+    #: "patch": a from-scratch ``PatchEncoder``; "dinosiglip": upstream's fused DINOv2 + SigLIP timm ViTs
+    #: (``hvla.modules.vision``; their weights come from a converted checkpoint, see ``hvla.modules.upstream``).
+    vision_encoder: str = "patch"
+    #: The fused encoder's two timm architectures, DINOv2 first (built without weights).
+    timm_models: tuple[str, ...] = DINOSIGLIP_TIMM_MODELS
+    #: timm keyword arguments applied to both ViTs, e.g. {"embed_dim": 32, "depth": 3, "num_heads": 2} for a
+    #: small model of the same layout; empty for the published architectures.
+    vit_overrides: dict[str, int] = field(default_factory=dict)
+    #: Prompt tokens the LLM reads; longer prompts are cut, with a warning once per prompt.
     max_instruction_tokens: int = 64
     num_action_queries: int = NUM_ACTION_QUERIES
     prompt_template: str = "In: What action should the robot take to {instruction}?\nOut:"
+    #: Lower-case the instruction before it fills the prompt (upstream does).
+    lowercase_instruction: bool = False
+    #: Prompt tokens that come before the vision tokens (upstream: 1, the vision follows the prompt's first token).
+    prompt_tokens_before_vision: int = 0
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch_size:
@@ -136,6 +160,32 @@ class Qwen2BackboneConfig:
             )
         if "{instruction}" not in self.prompt_template:
             raise ValueError("Qwen2BackboneConfig: prompt_template must contain '{instruction}'")
+        if self.vision_encoder not in VISION_ENCODERS:
+            raise ValueError(f"Qwen2BackboneConfig: vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}")
+        if self.vision_encoder == "dinosiglip" and len(self.timm_models) != 2:
+            raise ValueError(f"Qwen2BackboneConfig: timm_models must name 2 ViTs (DINOv2, SigLIP), got {self.timm_models}")
+        if not isinstance(self.vit_overrides, dict) or not all(isinstance(k, str) for k in self.vit_overrides):
+            raise ValueError(
+                f"Qwen2BackboneConfig: vit_overrides must map timm argument names to values, got {self.vit_overrides!r}"
+            )
+        if self.prompt_tokens_before_vision < 0:
+            raise ValueError(
+                f"Qwen2BackboneConfig: prompt_tokens_before_vision must be >= 0, got {self.prompt_tokens_before_vision}"
+            )
+
+    @classmethod
+    def vla_adapter(cls, llm_path: str, **fields: Any) -> "Qwen2BackboneConfig":
+        """Upstream VLA-Adapter's backbone: the fused DINOv2 + SigLIP encoder, its prompt (lower-cased
+        instruction, vision after the prompt's first token); ``fields`` override any other field."""
+        defaults: dict[str, Any] = {
+            "vision_encoder": "dinosiglip",
+            "vision_width": 2176,
+            "prompt_template": VLA_ADAPTER_PROMPT,
+            "lowercase_instruction": True,
+            "prompt_tokens_before_vision": 1,
+            "max_instruction_tokens": 256,
+        }
+        return cls(llm_path=llm_path, **{**defaults, **fields})
 
 
 BackboneConfig = CompactBackboneConfig | Qwen2BackboneConfig
@@ -162,6 +212,11 @@ class HealthVLAConfig:
     state_dim: int = STATE_DIM
     #: Action dims passed through normalisation unchanged: the gripper (-1 open, +1 close).
     unnormalized_action_dims: tuple[int, ...] = (ACTION_DIM - 1,)
+    #: The head's gripper values (the last action dim, unnormalised) for (open, close). The env's are
+    #: (-1, 1); upstream VLA-Adapter's (1, 0). Actions are mapped to the env's convention and targets back.
+    gripper_open_close: tuple[float, float] = (-1.0, 1.0)
+    #: Send the env sign(gripper), i.e. -1 or +1, as upstream does when it executes an action.
+    binarize_gripper: bool = False
     #: Image augmentation (``hvla.modules.augmentation``): crop area (0.9 in the paper, 1 = none)
     #: and colour jitter, applied in training mode; eval mode takes the centre crop.
     image_crop_area: float = 1.0
@@ -173,6 +228,18 @@ class HealthVLAConfig:
         bad = [d for d in self.unnormalized_action_dims if not 0 <= d < self.head.action_dim]
         if bad:
             raise ValueError(f"HealthVLAConfig: unnormalized_action_dims {bad} outside 0..{self.head.action_dim - 1}")
+        if len(self.gripper_open_close) != 2 or self.gripper_open_close[0] == self.gripper_open_close[1]:
+            raise ValueError(f"HealthVLAConfig: gripper_open_close must be two different values, got {self.gripper_open_close}")
+        gripper_dim = self.head.action_dim - 1
+        if self.custom_gripper and gripper_dim not in self.unnormalized_action_dims:
+            raise ValueError(
+                f"HealthVLAConfig: gripper_open_close / binarize_gripper need the gripper dim {gripper_dim} in unnormalized_action_dims"
+            )
+
+    @property
+    def custom_gripper(self) -> bool:
+        """Whether the head's gripper convention differs from the env's (-1 open, +1 close, not rounded)."""
+        return tuple(self.gripper_open_close) != (-1.0, 1.0) or self.binarize_gripper
 
     @classmethod
     def paper(cls, llm_path: str) -> "HealthVLAConfig":
@@ -188,7 +255,10 @@ class HealthVLAConfig:
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["backbone"] = {"type": self.backbone.type, **data["backbone"]}
+        if "timm_models" in data["backbone"]:
+            data["backbone"]["timm_models"] = list(self.backbone.timm_models)
         data["unnormalized_action_dims"] = list(self.unnormalized_action_dims)
+        data["gripper_open_close"] = list(self.gripper_open_close)
         return data
 
     @classmethod

@@ -48,7 +48,13 @@ from hvla.modules.action_head import BridgeAttentionActionHead
 from hvla.modules.augmentation import ImageAugmentation
 from hvla.modules.backbones import build_backbone
 from hvla.modules.configs import HealthVLAConfig
-from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, feature_statistics
+from hvla.modules.normalization import (
+    ACTION_STATS_KEY,
+    STATE_STATS_KEY,
+    BoundsQ99Normalizer,
+    GripperConvention,
+    feature_statistics,
+)
 from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector
 
 #: The head's prediction in normalised action space (a root key: ``vla_action`` takes only ``chunk``).
@@ -118,8 +124,13 @@ class HealthConditionedVLA(TensorDictSequential):
                 in_keys=[NORMALIZED_CHUNK_KEY, PROPRIO_TOKEN_KEY, HEALTH_KEY],
                 out_keys=[NORMALIZED_CHUNK_KEY],
             )
+        gripper = (
+            GripperConvention(head.action_dim - 1, *config.gripper_open_close, config.binarize_gripper)
+            if config.custom_gripper
+            else None
+        )
         stages["unnormalize_action"] = TensorDictModule(
-            BoundsQ99Normalizer(head.action_dim, config.unnormalized_action_dims, inverse=True),
+            BoundsQ99Normalizer(head.action_dim, config.unnormalized_action_dims, inverse=True, gripper=gripper),
             in_keys=[NORMALIZED_CHUNK_KEY],
             out_keys=[ACTION_CHUNK_KEY],
         )
@@ -270,18 +281,19 @@ class HealthConditionedVLA(TensorDictSequential):
         }
         problems = []
         if missing:
-            problems.append(f"missing keys {_preview(missing)}")
+            problems.append(f"missing keys {preview(missing)}")
         if unexpected:
-            problems.append(f"unexpected keys {_preview(unexpected)}")
+            problems.append(f"unexpected keys {preview(unexpected)}")
         if mismatched:
             shapes = [f"{name}: checkpoint {got} vs model {want}" for name, (got, want) in mismatched.items()]
-            problems.append(f"shape mismatch {_preview(shapes)}")
+            problems.append(f"shape mismatch {preview(shapes)}")
         if problems:
             raise ValueError(f"{source} does not match the model its config describes: " + "; ".join(problems))
         self.load_state_dict(tensors)
 
 
-def _preview(items: list[str], limit: int = 5) -> str:
+def preview(items: list[str], limit: int = 5) -> str:
+    """The first ``limit`` of ``items`` for an error message, with their count when there are more."""
     shown = ", ".join(items[:limit])
     return f"[{shown}{f', ... ({len(items)} in all)' if len(items) > limit else ''}]"
 
