@@ -372,7 +372,7 @@ def convert_vla_adapter(
     if missing:
         problems.append(f"entries the upstream checkpoint lacks: {preview(missing)}")
     if problems:
-        raise ValueError(f"{source} does not fit the model its config describes: " + "; ".join(problems[:8]))
+        raise ValueError(f"{source} does not fit the model its config describes: {preview(problems)}")
     model.load_checked_state_dict({**expected, **converted}, source=str(source))
     model.set_normalization_stats({STATE_STATS_KEY: statistics["proprio"], ACTION_STATS_KEY: statistics["action"]})
     model.save_pretrained(destination)
