@@ -308,6 +308,15 @@ def test_the_converted_model_computes_what_the_upstream_weights_compute(upstream
             torch.testing.assert_close(actions[element], reference_actions(chunk), rtol=1e-4, atol=1e-4)
 
 
+def test_a_converted_checkpoint_moved_elsewhere_still_loads(converted_dir, tmp_path):
+    """The converted config names its language model relative to the checkpoint directory."""
+    assert json.loads((converted_dir / "config.json").read_text())["config"]["backbone"]["llm_path"] == "language_model"
+    moved = tmp_path / "moved"
+    shutil.copytree(converted_dir, moved)
+    model = HealthConditionedVLA.from_pretrained(moved)
+    assert Path(model.config.backbone.llm_path) == (moved / "language_model").resolve()
+
+
 def test_every_upstream_key_is_used_or_refused_by_name(upstream_dir, converted_dir):
     report = json.loads((converted_dir / REPORT_FILE).read_text())
     upstream = _upstream_tensors(upstream_dir)

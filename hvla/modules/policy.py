@@ -218,7 +218,7 @@ class HealthConditionedVLA(TensorDictSequential):
             "format_version": FORMAT_VERSION,
             "weights_file": weights_file,
             "weights_sha256": digest,
-            "config": self.config.to_dict(),
+            "config": _config_relative_to(self.config.to_dict(), directory),
         }
         write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
         for stale in directory.glob("model-*.safetensors"):
@@ -243,7 +243,7 @@ class HealthConditionedVLA(TensorDictSequential):
                 f"{directory} now holds other weights ({manifest['weights_file']}) than {weights_digest}: "
                 "it was re-saved since it was chosen"
             )
-        model = cls(HealthVLAConfig.from_dict(manifest["config"]))
+        model = cls(HealthVLAConfig.from_dict(_config_resolved_in(manifest["config"], Path(directory))))
         model.load_checked_state_dict(tensors, source=str(Path(directory) / manifest["weights_file"]))
         return model.to(device).eval()
 
@@ -296,6 +296,24 @@ def preview(items: list[str], limit: int = 5) -> str:
     """The first ``limit`` of ``items`` for an error message, with their count when there are more."""
     shown = ", ".join(items[:limit])
     return f"[{shown}{f', ... ({len(items)} in all)' if len(items) > limit else ''}]"
+
+
+def _config_relative_to(config: dict[str, Any], directory: Path) -> dict[str, Any]:
+    """``config`` as saved in ``directory``: a backbone LLM stored inside the checkpoint is named relative
+    to it, so the directory can be moved or copied whole."""
+    llm_path = config["backbone"].get("llm_path")
+    if llm_path is not None and Path(llm_path).resolve().is_relative_to(directory.resolve()):
+        relative = Path(llm_path).resolve().relative_to(directory.resolve())
+        config = {**config, "backbone": {**config["backbone"], "llm_path": str(relative)}}
+    return config
+
+
+def _config_resolved_in(config: dict[str, Any], directory: Path) -> dict[str, Any]:
+    """``config`` read from ``directory``: a relative backbone LLM path is relative to that directory."""
+    llm_path = config.get("backbone", {}).get("llm_path") if isinstance(config, dict) else None
+    if isinstance(llm_path, str) and not Path(llm_path).is_absolute():
+        config = {**config, "backbone": {**config["backbone"], "llm_path": str((directory / llm_path).resolve())}}
+    return config
 
 
 def weights_digest(directory: str | os.PathLike) -> str:
