@@ -71,10 +71,10 @@ def main(config: BCFinetuneConfig) -> None:
         if config.data.policy_first else ExpertEpisodes(),
         workers=config.workers,
     )
-    dataset = open_training_dataset(data)
+    dataset = open_training_dataset(data, features=config.data.features)
     print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
     result = fine_tune(config.base, [dataset], method, config.train, config.output, config.logger)
-    result = dagger(config.base, data, config.data.clean_plan(), result, method, config.dagger, config.train,
+    result = dagger(config.base, dataset, config.data.clean_plan(), result, method, config.dagger, config.train,
                     config.output, config.workers, config.logger)
     print(f"the health-conditioned model: {result.model_dir}")
 

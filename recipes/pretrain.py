@@ -10,6 +10,8 @@ it first records healthy expert episodes from the training init states (cached u
     python recipes/pretrain.py --data.noisy_episodes_per_task 30 --init outputs/pretrain/model \\
         --output outputs/pretrain_dart    # warm start on clean + DART-noise demonstrations
     python recipes/pretrain.py --train "include recipes/configs/train/paper.yaml" --data.path /path/to/dataset   # the paper's optimiser
+    python recipes/pretrain.py --data.path /path/to/libero_spatial --data.features "include recipes/configs/features/libero.yaml" \
+        --data.features.image_size 128 --eval.episodes_per_cell 0   # on LeRobot's LIBERO data (docs/data.md)
     python recipes/pretrain.py --help                            # every setting (hvla/configs/pretrain.py)
 
 The trained model is written to ``<output>/model``; ``--export checkpoints/base`` replaces that
@@ -24,12 +26,12 @@ import hvla  # noqa: F401  (headless rendering)
 from hvla.agents.episodes import ExpertEpisodes
 from hvla.configs import parse_config
 from hvla.configs.pretrain import PretrainConfig
-from hvla.data import load_quantile_stats, open_training_dataset
+from hvla.data import dataset_quantile_stats, open_training_dataset
 from hvla.data.caching import healthy_data_root
 from hvla.data.collection import ensure_dataset
 from hvla.evaluation import evaluate_grid, paper_conditions
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
-from hvla.trainers import export_model, train
+from hvla.trainers import check_dataset_fits, export_model, train
 
 #: The CPU default: the compact backbone with 16 action queries (64 in the paper's model).
 CPU_BASE_CONFIG = HealthVLAConfig(use_health=False, backbone=CompactBackboneConfig(num_action_queries=16))
@@ -48,9 +50,11 @@ def main(config: PretrainConfig) -> None:
         healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise),
         data.plan(), ExpertEpisodes(), workers=config.workers,
     )
+    dataset = open_training_dataset(root, features=data.features)
     if config.init is None:
-        policy.set_normalization_stats(load_quantile_stats(root))
-    result = train(policy, open_training_dataset(root), config.train, config.output, trainable=None, logger_type=config.logger)
+        check_dataset_fits(policy, dataset)  # before its statistics are computed
+        policy.set_normalization_stats(dataset_quantile_stats(dataset))
+    result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
     print(f"trained {result.steps} steps, final loss {result.final_loss:.4f}; model in {result.model_dir}")
     if config.export is not None:
         print(f"exported to {export_model(result.model_dir, config.export)}")

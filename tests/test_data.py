@@ -378,7 +378,7 @@ def test_keep_only_successful_discards_failed_episodes(tmp_path):
     assert table["success"].all()
 
 
-def test_training_dataset_requires_the_health_feature(tmp_path):
+def test_training_dataset_requires_the_cameras(tmp_path):
     features = {
         name: {"dtype": "float32", "shape": (size,), "names": None}
         for name, size in [("observation.state", 8), ("action", 7)]
@@ -392,7 +392,8 @@ def test_training_dataset_requires_the_health_feature(tmp_path):
         )
     dataset.save_episode()
     dataset.finalize()
-    with pytest.raises(ValueError, match="observation.health"):
+    has = r"no observation\.images\.agentview, observation\.images\.wrist; it has \['action', 'observation\.state'\]"
+    with pytest.raises(ValueError, match=has):
         open_training_dataset(tmp_path / "plain")
     with pytest.raises(FileNotFoundError, match="info.json"):
         open_training_dataset(tmp_path / "missing")

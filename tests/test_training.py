@@ -224,16 +224,6 @@ def test_batches_depend_only_on_seed_and_index():
     assert sorted(sum(full[:6], [])) == sorted(set(sum(full[:6], [])))  # one epoch holds no repeats
 
 
-def test_dataset_without_health_is_rejected(dataset_root, tmp_path):
-    info_path = tmp_path / "no_health" / "meta" / "info.json"
-    shutil.copytree(dataset_root, tmp_path / "no_health")
-    info = json.loads(info_path.read_text())
-    del info["features"]["observation.health"]
-    info_path.write_text(json.dumps(info))
-    with pytest.raises(ValueError, match="observation.health"):
-        open_training_dataset(tmp_path / "no_health")
-
-
 def test_base_checkpoint_of_another_config_is_rejected(dataset_root, tmp_path):
     conditioned = HealthConditionedVLA(HealthVLAConfig(**{**TINY.__dict__, "use_health": True}))
     conditioned.save_pretrained(tmp_path / "conditioned")

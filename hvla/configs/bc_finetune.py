@@ -4,6 +4,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hvla.configs import EvalConfig, RandomPlanHealth, require
+from hvla.data import FeatureMap
 from hvla.data.collection import (
     EpisodeSpec,
     grid_plan,
@@ -25,6 +26,8 @@ class FinetuneDataConfig:
 
     # A LeRobot fine-tuning dataset (null: record the plan below).
     path: Path | None = None
+    # How the dataset at --data.path reads if hvla did not record it (preset: recipes/configs/features/libero.yaml).
+    features: FeatureMap = field(default_factory=FeatureMap)
     # When recording: episodes per task x joint x paper weakness level (init states 0..).
     episodes_per_cell: int = 1
     # When recording: healthy episodes per task (init states 20..).
@@ -41,6 +44,8 @@ class FinetuneDataConfig:
     random_seed: int = 0
 
     def __post_init__(self) -> None:
+        require(self.path is not None or self.features == FeatureMap(),
+                "--data.features maps a dataset given with --data.path; the data recorded without it is hvla's own")
         require(self.episodes_per_cell >= 1, f"--data.episodes_per_cell must be >= 1, got {self.episodes_per_cell}")
         require(self.healthy_per_task >= 0, f"--data.healthy_per_task must be >= 0, got {self.healthy_per_task}")
         require(0.0 <= self.execution_noise <= 1.0, f"--data.execution_noise must lie in [0, 1], got {self.execution_noise}")

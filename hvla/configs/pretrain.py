@@ -4,6 +4,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hvla.configs import EvalConfig, require
+from hvla.data import FeatureMap
 from hvla.data.collection import EpisodeSpec, healthy_plan, with_execution_noise
 from hvla.envs.tasks import check_init_states
 from hvla.trainers.bc import TrainConfig
@@ -15,6 +16,8 @@ class HealthyDataConfig:
 
     # A healthy LeRobot dataset (null: record one).
     path: Path | None = None
+    # How the dataset at --data.path reads if hvla did not record it (preset: recipes/configs/features/libero.yaml).
+    features: FeatureMap = field(default_factory=FeatureMap)
     # When recording: clean demonstrations per task (init states 0..).
     episodes_per_task: int = 30
     # When recording: also this many per task with DART noise on the executed actions (labels stay the expert's).
@@ -23,6 +26,8 @@ class HealthyDataConfig:
     execution_noise: float = 0.3
 
     def __post_init__(self) -> None:
+        require(self.path is not None or self.features == FeatureMap(),
+                "--data.features maps a dataset given with --data.path; the data recorded without it is hvla's own")
         require(self.episodes_per_task >= 1, f"--data.episodes_per_task must be >= 1, got {self.episodes_per_task}")
         require(self.noisy_episodes_per_task >= 0,
                 f"--data.noisy_episodes_per_task must be >= 0, got {self.noisy_episodes_per_task}")

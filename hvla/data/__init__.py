@@ -12,9 +12,13 @@ per-frame constant episode metadata: ``meta.task_id``, ``meta.init_state_id``,
 targets of ``open_training_dataset`` stop before such a step).
 
 ``meta/stats.json`` holds exact quantiles for state, health and action (see ``hvla.data.stats``).
+
+A LeRobot dataset hvla did not record reads through a ``FeatureMap`` (``FeatureMap.libero()`` for
+LeRobot's LIBERO datasets): its features renamed to these, its gripper in hvla's convention, health
+ones where it has none.
 """
 
-from hvla.data.configuration import DEFAULT_REPO_ID, RecordingConfig
+from hvla.data.configuration import DEFAULT_REPO_ID, FeatureMap, RecordingConfig
 from hvla.data.features import (
     ACTION_EXECUTED,
     CAMERA_FEATURES,
@@ -38,6 +42,7 @@ from hvla.data.reading import (
 from hvla.data.stats import (
     QUANTILE_FEATURES,
     compute_exact_quantiles,
+    dataset_quantile_stats,
     load_quantile_stats,
     write_exact_quantiles,
 )
@@ -58,9 +63,11 @@ __all__ = [
     "batch_to_tensordict",
     "EpisodeMetadata",
     "EpisodeWriter",
+    "FeatureMap",
     "RecordingConfig",
     "Source",
     "compute_exact_quantiles",
+    "dataset_quantile_stats",
     "dataset_features",
     "load_quantile_stats",
     "make_dataloader",

@@ -44,6 +44,8 @@ STEP_KEYS: dict[str, NestedKey] = {
     OBS_JOINT_VEL: JOINT_VEL_KEY,
     ACTION: ACTION_KEY,
 }
+#: What a health-conditioned policy reads from a dataset.
+POLICY_FEATURES: tuple[str, ...] = (*CAMERA_FEATURES.values(), OBS_STATE, OBS_HEALTH, ACTION)
 SUCCESS_KEY: NestedKey = ("next", "success")
 #: In a rollout whose recorded ``action`` is a label the env did not necessarily execute (DAgger):
 #: the action it executed.

@@ -1,5 +1,7 @@
-"""Reading hvla datasets: training view with action chunks, DataLoader, per-episode metadata table."""
+"""Reading datasets: training view with action chunks (of hvla's datasets and, through a ``FeatureMap``,
+of LeRobot datasets hvla did not record), DataLoader, per-episode metadata table."""
 
+import warnings
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -11,15 +13,18 @@ import pyarrow.dataset as pa_ds
 import torch
 from lerobot.datasets import LeRobotDataset, video_utils
 from lerobot.datasets.io_utils import load_info, load_tasks
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.processor.rename_processor import RenameObservationsProcessorStep
+from lerobot.utils.constants import ACTION, DEFAULT_FEATURES
 from tensordict import NonTensorStack, TensorDict
 from torch.utils.data import DataLoader
+from torchvision.transforms.v2 import Resize
 
 from hvla.data.commits import check_finalized, recover
-from hvla.data.configuration import DEFAULT_REPO_ID, video_backend
+from hvla.data.configuration import DEFAULT_REPO_ID, FeatureMap, video_backend
 from hvla.data.features import (
     ACTION_EXECUTED,
     CAMERA_FEATURES,
+    HEALTHY,
     META_DEGRADED_JOINT,
     META_INIT_HEALTH,
     META_INIT_STATE_ID,
@@ -28,13 +33,13 @@ from hvla.data.features import (
     META_TASK_ID,
     META_WEAKNESS,
     OBS_HEALTH,
+    POLICY_FEATURES,
     STEP_KEYS,
     Source,
 )
-from hvla.keys import ACTION_IS_PAD_KEY, CHUNK_SIZE, INSTRUCTION_KEY
+from hvla.health import NUM_JOINTS
+from hvla.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_SIZE, INSTRUCTION_KEY
 
-#: What a health-conditioned policy reads from a dataset.
-POLICY_FEATURES: tuple[str, ...] = (*CAMERA_FEATURES.values(), OBS_STATE, OBS_HEALTH, ACTION)
 _EPISODE_COLUMNS: dict[str, str] = {
     META_TASK_ID: "task_id",
     META_INIT_STATE_ID: "init_state_id",
@@ -47,20 +52,45 @@ _EPISODE_COLUMNS: dict[str, str] = {
 
 
 def open_training_dataset(
-    root: str | Path, chunk_size: int = CHUNK_SIZE, repo_id: str = DEFAULT_REPO_ID, **dataset_kwargs: Any
+    root: str | Path,
+    chunk_size: int = CHUNK_SIZE,
+    repo_id: str = DEFAULT_REPO_ID,
+    features: FeatureMap | None = None,
+    **dataset_kwargs: Any,
 ) -> "TrainingDataset":
-    """A local dataset whose items carry ``action`` (chunk_size, 7) and ``action_is_pad``.
+    """A local dataset whose items carry ``POLICY_FEATURES``, ``action`` (chunk_size, 7) and ``action_is_pad``.
 
-    Chunks are padded at the true episode end: LeRobot repeats the last action there and sets
-    ``action_is_pad``. Raises ValueError when a feature of ``POLICY_FEATURES`` is missing, or
-    for expert-labelled episodes recorded without ``action_executed`` (see ``TrainingDataset``).
+    ``features`` says how a dataset hvla did not record reads (default: hvla's own names). A dataset
+    without ``observation.health`` reads as healthy (ones) and says so in one warning. Chunks are
+    padded at the true episode end: LeRobot repeats the last action there and sets
+    ``action_is_pad``. Raises ValueError when a feature the policy reads is missing (naming it and
+    listing what the dataset has), when the action is not hvla's 7 dims, or for expert-labelled
+    episodes recorded without ``action_executed`` (see ``TrainingDataset``).
     """
+    features = features or FeatureMap()
     info = load_info(_dataset_root(root))
-    missing = [name for name in POLICY_FEATURES if name not in info.features]
+    sources = {name: features.source(name) for name in POLICY_FEATURES}
+    health_is_optional = sources[OBS_HEALTH] == OBS_HEALTH  # an explicitly mapped health feature must exist
+    missing = [
+        source if source == name else f"{source} (read as {name})"
+        for name, source in sources.items()
+        if source not in info.features and not (name == OBS_HEALTH and health_is_optional)
+    ]
     if missing:
-        raise ValueError(f"dataset at {root} lacks {missing}, needed by a health-conditioned policy")
+        stored = sorted(name for name in info.features if name not in DEFAULT_FEATURES)
+        raise ValueError(
+            f"dataset at {root} has no {', '.join(missing)}; it has {stored} (map yours with --data.features.rename_map)"
+        )
+    action_shape = tuple(info.features[sources[ACTION]]["shape"])
+    if action_shape != (ACTION_DIM,):
+        raise ValueError(
+            f"dataset at {root}: {sources[ACTION]} has shape {action_shape}; hvla's action is ({ACTION_DIM},): "
+            "eef delta position, eef delta axis-angle, gripper"
+        )
+    if sources[OBS_HEALTH] not in info.features:
+        warnings.warn(f"dataset at {root} has no {OBS_HEALTH}: every frame reads as healthy (ones)", stacklevel=2)
     window = [step / info.fps for step in range(chunk_size)]
-    delta_timestamps = {ACTION: window}
+    delta_timestamps = {sources[ACTION]: window}
     if ACTION_EXECUTED in info.features:
         delta_timestamps[ACTION_EXECUTED] = window
     elif META_SOURCE in info.features and (read_episode_metadata(root)["source"] == Source.EXPERT_LABELLED.name.lower()).any():
@@ -68,13 +98,19 @@ def open_training_dataset(
             f"{root} holds DAgger episodes recorded before hvla stored which frames the policy drove ({ACTION_EXECUTED}); "
             "their chunk targets would repeat the expert's corrections: move the dataset away to record it again"
         )
+    if features.image_size is not None:
+        if "image_transforms" in dataset_kwargs:
+            raise ValueError("pass either image_transforms or a FeatureMap with image_size, not both")
+        dataset_kwargs["image_transforms"] = Resize((features.image_size, features.image_size), antialias=True)
     dataset_kwargs.setdefault("video_backend", video_backend())
-    return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, **dataset_kwargs)
+    return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, features=features, **dataset_kwargs)
 
 
 class TrainingDataset(LeRobotDataset):
-    """LeRobot's dataset, with ``action_is_pad`` also set on every chunk step after the first one
-    the env did not execute as recorded (``action_executed`` False: a DAgger frame the policy drove).
+    """LeRobot's dataset read through a ``FeatureMap``: items and columns carry hvla's feature names
+    and gripper convention, ones as health where the dataset has none; and ``action_is_pad`` is also
+    set on every chunk step after the first one the env did not execute as recorded
+    (``action_executed`` False: a DAgger frame the policy drove).
 
     There the recorded actions are the expert's reactions to states the policy's own actions
     led to, not a plan the expert would carry out from the chunk's first frame: fitting them as
@@ -83,17 +119,60 @@ class TrainingDataset(LeRobotDataset):
     before ``action_executed`` existed keep every step.
     """
 
+    def __init__(self, *args: Any, features: FeatureMap | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.feature_map = features or FeatureMap()
+        renames = self.feature_map.rename_map
+        pad_renames = {f"{source}_is_pad": f"{target}_is_pad" for source, target in renames.items()}  # a chunk's mask follows it
+        self._rename = RenameObservationsProcessorStep({**renames, **pad_renames})  # LeRobot's own renaming step
+
     def _download(self, *args: Any, **kwargs: Any) -> None:
         """Never the hub: LeRobot downloads when the local files do not load."""
         raise FileNotFoundError(f"the dataset at {self.root} does not load from its local files; nothing is downloaded")
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        item = super().__getitem__(index)
+        item = self._rename.observation(super().__getitem__(index))
+        item[ACTION] = self.feature_map.gripper_to_hvla(item[ACTION])
+        if OBS_HEALTH not in item:
+            item[OBS_HEALTH] = torch.ones(NUM_JOINTS)
         executed = item.pop(ACTION_EXECUTED, None)
         item.pop(f"{ACTION_EXECUTED}_is_pad", None)
         if executed is not None:
             item[ACTION_IS_PAD_KEY] = item[ACTION_IS_PAD_KEY] | ~executed_prefix(executed.reshape(-1).to(torch.bool))
         return item
+
+    @property
+    def policy_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The per-frame shape of each of ``POLICY_FEATURES`` in an item (cameras channel-first, resized)."""
+        shapes = {}
+        for name in POLICY_FEATURES:
+            source = self.feature_map.source(name)
+            stored = self.meta.features.get(source)
+            shape = (NUM_JOINTS,) if stored is None else tuple(stored["shape"])  # only health may be absent
+            if name in CAMERA_FEATURES.values():
+                # Stored (H, W, 3) as LeRobot writes (whatever its names say) or (3, H, W); read as (3, H, W).
+                height, width = shape[:2] if shape[-1] == 3 else shape[1:]
+                size = self.feature_map.image_size
+                shape = (3, height, width) if size is None else (3, size, size)
+            shapes[name] = shape
+        return shapes
+
+    def column(self, name: str) -> torch.Tensor:
+        """hvla's vector feature or ``meta.*`` column ``name`` of every frame [N, size], as items read it.
+
+        The action's gripper is in hvla's convention; a dataset without health or episode metadata
+        reads as healthy (``observation.health`` ones, ``meta.degraded_joint`` ``HEALTHY``).
+        """
+        source = self.feature_map.source(name)
+        if source in self.hf_dataset.column_names:
+            values = self.hf_dataset.select_columns([source]).with_format("torch")[:][source]
+            values = values.reshape(len(values), -1)
+            return self.feature_map.gripper_to_hvla(values) if name == ACTION else values
+        if name == OBS_HEALTH:
+            return torch.ones(len(self), NUM_JOINTS)
+        if name == META_DEGRADED_JOINT:
+            return torch.full((len(self), 1), HEALTHY)
+        raise KeyError(f"dataset at {self.root} has no {source}")
 
 
 def executed_prefix(executed: torch.Tensor) -> torch.Tensor:
@@ -124,13 +203,14 @@ def batch_to_tensordict(batch: dict[str, Any]) -> TensorDict:
     """A collated LeRobot batch in the canonical VLA layout the policy reads.
 
     Cameras (float [B, 3, H, W] in [0, 1]), state, health and the action chunk [B, C, 7] go to
-    their step keys, the task strings to ``language_instruction``, ``action_is_pad`` stays.
+    their step keys (so do joint positions and velocities where the dataset has them), the task
+    strings to ``language_instruction``, ``action_is_pad`` stays.
     """
-    missing = [name for name in (*STEP_KEYS, "task", ACTION_IS_PAD_KEY) if name not in batch]
+    missing = [name for name in (*POLICY_FEATURES, "task", ACTION_IS_PAD_KEY) if name not in batch]
     if missing:
         raise ValueError(f"batch lacks {missing}; open the dataset with open_training_dataset")
     size = len(batch["task"])
-    out = TensorDict({key: batch[name] for name, key in STEP_KEYS.items()}, batch_size=[size])
+    out = TensorDict({key: batch[name] for name, key in STEP_KEYS.items() if name in batch}, batch_size=[size])
     out[ACTION_IS_PAD_KEY] = batch[ACTION_IS_PAD_KEY].to(torch.bool)
     out[INSTRUCTION_KEY] = NonTensorStack(*batch["task"])
     return out

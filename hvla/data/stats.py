@@ -21,7 +21,7 @@ from lerobot.datasets.io_utils import load_stats, write_stats
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from hvla.data.features import OBS_HEALTH
-from hvla.data.reading import read_frame_table
+from hvla.data.reading import TrainingDataset, read_frame_table
 
 #: Features whose stored quantiles are exact.
 QUANTILE_FEATURES: tuple[str, ...] = (OBS_STATE, OBS_HEALTH, ACTION)
@@ -41,6 +41,18 @@ def compute_exact_quantiles(root: str | Path) -> dict[str, dict[str, np.ndarray]
         values = np.asarray(column.flatten()).reshape(len(column), -1)
         quantiles[name] = {_quantile_key(q): np.quantile(values, q, axis=0) for q in DEFAULT_QUANTILES}
     return quantiles
+
+
+def dataset_quantile_stats(dataset: TrainingDataset) -> dict[str, dict[str, torch.Tensor]]:
+    """``load_quantile_stats``' dict, exact over ``dataset``'s frames as its items read them (through its
+    ``FeatureMap``): the statistics of any dataset, hvla's or not, without writing into it."""
+    stats = {}
+    for name in QUANTILE_FEATURES:
+        values = dataset.column(name).numpy()
+        stats[name] = {
+            _quantile_key(q): torch.as_tensor(np.quantile(values, q, axis=0), dtype=torch.float32) for q in (0.01, 0.99)
+        }
+    return stats
 
 
 def write_exact_quantiles(root: str | Path) -> None:

@@ -17,7 +17,7 @@ from torch.utils.data import Subset
 from torchrl.objectives import BCLoss
 
 from hvla.data.features import META_DEGRADED_JOINT, META_WEAKNESS
-from hvla.data.reading import batch_to_tensordict, make_dataloader
+from hvla.data.reading import TrainingDataset, batch_to_tensordict, make_dataloader
 from hvla.keys import ACTION_IS_PAD_KEY, ACTION_KEY
 from hvla.modules import NORMALIZED_CHUNK_KEY, HealthConditionedVLA
 
@@ -91,12 +91,12 @@ def bc_batch_from_slices(
     return add_bc_targets(batch, policy, clip)
 
 
-def out_of_range_targets(policy: HealthConditionedVLA, dataset: LeRobotDataset) -> pd.Series:
+def out_of_range_targets(policy: HealthConditionedVLA, dataset: TrainingDataset) -> pd.Series:
     """Share of frames whose action lies outside ``policy``'s q01/q99 (a target the clip would cut),
     by ``meta.degraded_joint`` (-1 healthy): how much of a fine-tuning set a frozen head's statistics lose."""
-    frames = dataset.hf_dataset.select_columns([ACTION_KEY, META_DEGRADED_JOINT]).with_format("torch")[:]
-    outside = (policy.normalize_action(frames[ACTION_KEY], clip=False).abs() > 1).any(-1)
-    return pd.Series(outside.numpy()).groupby(frames[META_DEGRADED_JOINT].numpy()).mean().rename("outside q01/q99")
+    outside = (policy.normalize_action(dataset.column(ACTION_KEY), clip=False).abs() > 1).any(-1)
+    joints = dataset.column(META_DEGRADED_JOINT).reshape(-1)
+    return pd.Series(outside.numpy()).groupby(joints.numpy()).mean().rename("outside q01/q99")
 
 
 #: Action dims per group in ``chunk_l1_by_condition``'s table.

@@ -1,7 +1,7 @@
 """Training loops: behaviour cloning (:mod:`~hvla.trainers.bc`), DAgger (:mod:`~hvla.trainers.dagger`) and
 on-policy refinement (:mod:`~hvla.trainers.rl`), sharing one checkpoint module (:mod:`~hvla.trainers.checkpointing`)."""
 
-from hvla.trainers.bc import StepBatchSampler, TrainConfig, TrainResult, train
+from hvla.trainers.bc import StepBatchSampler, TrainConfig, TrainResult, check_dataset_fits, train
 from hvla.trainers.checkpointing import (
     TRAINER_STATE,
     CorruptCheckpointError,
@@ -23,6 +23,7 @@ __all__ = [
     "StepBatchSampler",
     "TrainConfig",
     "TrainResult",
+    "check_dataset_fits",
     "dagger",
     "export_model",
     "fine_tune",

@@ -19,12 +19,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch.utils.data import ConcatDataset, Dataset, Sampler
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from hvla.data import batch_to_tensordict, make_dataloader, read_episode_metadata
-from hvla.data.features import META_SUCCESS
+from hvla.data.features import CAMERA_FEATURES, META_SUCCESS
 from hvla.devices import autocast, check_device_flags, cpu_copy, resolve_device
 from hvla.evaluation.plots import plot_loss_curve
 from hvla.modules import HealthConditionedVLA
@@ -143,12 +144,14 @@ def train(
     """Train ``policy`` on ``dataset`` (from ``hvla.data.open_training_dataset``) with chunk L1 BC.
 
     ``trainable`` names parameter groups to train (``policy.parameter_groups()``); None trains
-    everything. Resumes from ``output_dir/latest`` when it exists (on any device). Warns when a
+    everything. Resumes from ``output_dir/latest`` when it exists (on any device). Refuses a dataset
+    of other image or state sizes than the model's (:func:`check_dataset_fits`); warns when a
     dataset holds no successful episode (see :func:`warn_without_successes`). ``policy`` is moved to
     ``config.device`` and stays there; each batch crosses to it once.
     """
     output_dir = Path(output_dir)
     device = resolve_device(config.device, "--train.device")
+    check_dataset_fits(policy, dataset)
     warn_without_successes(dataset)
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
@@ -222,19 +225,45 @@ def train(
     return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
 
 
+def check_dataset_fits(policy: HealthConditionedVLA, dataset: Dataset) -> None:
+    """Raise ValueError unless each dataset (of a ``ConcatDataset`` too, from ``open_training_dataset``)
+    holds what ``policy`` reads: both cameras at its image size, its state and action sizes."""
+    config = policy.config
+    size = config.backbone.image_size
+    cameras = set(CAMERA_FEATURES.values())
+    reads = {
+        **dict.fromkeys(CAMERA_FEATURES.values(), (3, size, size)),
+        OBS_STATE: (config.state_dim,),
+        ACTION: (config.head.action_dim,),
+    }
+    for part in _parts(dataset):
+        shapes = part.policy_shapes
+        wrong = {name: shape for name, shape in reads.items() if shapes[name] != shape}
+        if wrong:
+            details = "; ".join(
+                f"{part.feature_map.source(name)} is {shapes[name]}, the model reads {shape}" for name, shape in wrong.items()
+            )
+            hint = f" (resize the cameras with --data.features.image_size {size})" if cameras & set(wrong) else ""
+            raise ValueError(f"dataset at {part.root} does not fit the model: {details}{hint}")
+
+
 def warn_without_successes(dataset: Dataset) -> None:
     """Warn for each dataset (of a ``ConcatDataset`` too) whose recorded episodes all failed.
 
     Cloning only failures teaches failing; a DAgger round's labelled rollouts may legitimately
     fail, so this warns rather than refuses. Datasets without ``meta.success`` are not checked.
     """
-    for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
+    for part in _parts(dataset):
         if META_SUCCESS in part.meta.features and not read_episode_metadata(part.root)["success"].any():
             warnings.warn(
                 f"{part.root} holds no successful episode ({part.meta.total_episodes} episodes, all failed): "
                 "behaviour cloning on it imitates failures",
                 stacklevel=3,
             )
+
+
+def _parts(dataset: Dataset) -> list[Dataset]:
+    return dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
 
 
 def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, history) -> tuple[int, torch.Tensor | None]:

@@ -14,7 +14,7 @@ from pathlib import Path
 from torch.utils.data import ConcatDataset
 
 from hvla.agents.episodes import ExpertLabelledEpisodes, PolicyFirstEpisodes
-from hvla.data import open_training_dataset
+from hvla.data import TrainingDataset, open_training_dataset
 from hvla.data.caching import expert_labelled_data_root
 from hvla.data.collection import EpisodeSpec, ensure_dataset
 from hvla.modules import HealthConditionedVLA
@@ -76,10 +76,6 @@ def fine_tune(
     The frozen head keeps the normalisation statistics the base was trained with.
     """
     policy = HealthConditionedVLA.from_base(base, healthy_anchored=method.healthy_anchored, health_residual=method.health_residual)
-    size = policy.config.backbone.image_size
-    stored = datasets[0].meta.features["observation.images.agentview"]["shape"][0]
-    if stored != size:
-        raise ValueError(f"the base checkpoint reads {size}x{size} images, the dataset holds {stored}x{stored}")
     dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
     result = train(policy, dataset, train_config, output, trainable=method.trainable, logger_type=logger_type)
     print(f"fine-tuned {result.steps} steps ({', '.join(method.trainable)}) on {len(dataset)} frames, "
@@ -89,7 +85,7 @@ def fine_tune(
 
 def dagger(
     base: Path,
-    data: Path,
+    data: TrainingDataset,
     plan: list[EpisodeSpec],
     first: TrainResult,
     method: MethodConfig,
@@ -101,13 +97,13 @@ def dagger(
 ) -> TrainResult:
     """``config.rounds`` DAgger rounds after ``first`` (the model trained on ``data`` alone); returns the last."""
     base_model = HealthConditionedVLA.from_pretrained(base)
-    datasets = [open_training_dataset(data)]
+    datasets = [data]
     result = first
     for round_index in range(1, config.rounds + 1):
         on_device = {"device": train_config.device, "precision": train_config.precision}  # the driving model's inference
         labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share, **on_device)
         episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **on_device) if config.policy_first else labelled
-        root = expert_labelled_data_root(data, result.model_dir, config.expert_share, config.policy_first)
+        root = expert_labelled_data_root(data.root, result.model_dir, config.expert_share, config.policy_first)
         datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers)))
         print(describe_action_range(base_model, datasets[-1], str(root)))
         result = fine_tune(base, datasets, method, train_config, output / f"dagger_round_{round_index}", logger_type)
