@@ -344,7 +344,7 @@ def test_keep_only_successful_discards_failed_episodes(tmp_path):
     assert table["success"].all()
 
 
-def test_training_dataset_requires_the_health_feature(tmp_path):
+def test_training_dataset_requires_the_cameras(tmp_path):
     features = {
         name: {"dtype": "float32", "shape": (size,), "names": None} for name, size in [("observation.state", 8), ("action", 7)]
     }
@@ -353,7 +353,8 @@ def test_training_dataset_requires_the_health_feature(tmp_path):
         dataset.add_frame({"observation.state": np.zeros(8, np.float32), "action": np.zeros(7, np.float32), "task": "t"})
     dataset.save_episode()
     dataset.finalize()
-    with pytest.raises(ValueError, match="observation.health"):
+    has = r"no observation\.images\.agentview, observation\.images\.wrist; it has \['action', 'observation\.state'\]"
+    with pytest.raises(ValueError, match=has):
         open_training_dataset(tmp_path / "plain")
     with pytest.raises(FileNotFoundError, match="info.json"):
         open_training_dataset(tmp_path / "missing")
