@@ -126,14 +126,15 @@ def chunk_l1_by_condition(
         for _, group in conditions.groupby(["joint", "weakness"])
     ])
     policy.eval()
+    device = next(policy.parameters()).device
     errors = []
     for batch in make_dataloader(Subset(dataset, picked.tolist()), batch_size=batch_size, shuffle=False):
-        batch = batch_to_tensordict(batch)
+        batch = batch_to_tensordict(batch).to(device, non_blocking=True)
         target = policy.normalize_action(batch.get(ACTION_KEY), clip=False)
         prediction = policy(batch.clone())[NORMALIZED_CHUNK_KEY]
         unpadded = (~batch[ACTION_IS_PAD_KEY]).unsqueeze(-1).to(target.dtype)
         errors.append(((prediction - target).abs() * unpadded).sum(-2) / unpadded.sum(-2))  # [B, 7]
-    error = torch.cat(errors).numpy()
+    error = torch.cat(errors).cpu().numpy()
     table = conditions.loc[picked].reset_index(drop=True)
     for name, dims in ACTION_GROUPS.items():
         table[name] = error[:, dims].mean(-1)
