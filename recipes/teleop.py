@@ -4,12 +4,13 @@
     python recipes/teleop.py --task 2 --init_state 10 --health "[1, 0.7, 1, 1, 1, 1, 1]" --root data/teleop
 
 The key map is printed on start and shown in the window; ``hvla.agents.teleop`` documents the mapping.
-Needs a display and the ``teleop`` extra (``pip install -e ".[teleop]"``).
+Needs a display (a desktop, ``ssh -X``, or ``xvfb-run`` on a headless machine; docs/data.md) and the
+``teleop`` extra (``pip install -e ".[teleop]"``).
 """
 
 import datasets
 
-from hvla.agents.teleop import run_teleop
+from hvla.agents.teleop import NoDisplayError, run_teleop
 from hvla.configs import parse_config
 from hvla.configs.teleop import TeleopRecipeConfig
 
@@ -17,6 +18,8 @@ from hvla.configs.teleop import TeleopRecipeConfig
 def main(config: TeleopRecipeConfig) -> None:
     try:
         run_teleop(config.session())
+    except NoDisplayError as error:
+        raise SystemExit(f"error: {error}") from None
     except KeyboardInterrupt:
         print(f"interrupted: any unsaved episode is discarded; the dataset at {config.root} is finalized")
 

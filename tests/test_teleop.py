@@ -10,7 +10,7 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from hvla.agents.teleop import Command, Phase, TeleopInput, TeleopSession, key_map_text, run_teleop
+from hvla.agents.teleop import Command, NoDisplayError, Phase, TeleopInput, TeleopSession, key_map_text, run_teleop
 from hvla.configs import parse_config
 from hvla.configs.teleop import TeleopRecipeConfig
 from hvla.data import DEFAULT_REPO_ID, SEVERAL_JOINTS, EpisodeWriter, RecordingConfig, read_episode_metadata
@@ -121,6 +121,16 @@ def test_interrupted_session_keeps_saved_episodes_and_moves_on_through_init_stat
     dataset = LeRobotDataset(DEFAULT_REPO_ID, root=root)
     assert (dataset.num_episodes, len(dataset)) == (2, 4)
     np.testing.assert_allclose(recorded_actions(dataset)[:, 1], [0.0, 1.0, 0.0, 1.0])  # 50 px in a tick: full speed
+
+
+def test_without_a_display_teleop_fails_before_any_work(tmp_path, monkeypatch):
+    """SDL falls back to an invisible window when no display answers; teleop says so instead of recording blind."""
+    for variable in ("SDL_VIDEODRIVER", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(variable, raising=False)
+    root = tmp_path / "teleop"
+    with pytest.raises(NoDisplayError, match="no display.*xvfb-run"):
+        run_teleop(parse_args(["--root", str(root)]), poll_events=ScriptedTicks([[press(QUIT)]]))
+    assert not root.exists()
 
 
 def test_an_episode_that_ends_waits_for_save_or_discard(tmp_path):

@@ -6,7 +6,8 @@ session, one env step per 20 Hz frame tick. Three pieces, composed by :func:`run
 - :class:`TeleopInput` (pure): pygame events -> one 7-D action per tick + session commands;
 - :class:`TeleopSession` (no pygame): episodes on a :class:`DegradedArmEnv`, saved with an
   :class:`EpisodeWriter` as ``Source.TELEOP`` or discarded;
-- :class:`TeleopWindow`: the agentview and wrist cameras side by side, a status line, the key map.
+- :class:`TeleopWindow`: the agentview and wrist cameras side by side, a status line, the key map,
+  drawn by SDL in software (MuJoCo renders the cameras offscreen; no second GL context).
 
 Mouse mapping, in the agentview camera's frame (it faces the robot from the front): motion to the
 right is +y, motion down the screen (towards the camera) is +x; with the right button held,
@@ -22,6 +23,7 @@ finalized on the way out, still opens.
 import os
 import warnings
 from collections.abc import Callable, Iterable, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -50,6 +52,19 @@ GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
 GRIPPER_KEY = pygame.K_SPACE
 #: Pixels per camera view in the window (the images are scaled up to it).
 VIEW_SIZE = 384
+#: SDL's video drivers that show nothing: SDL falls back to them silently when no display answers.
+HEADLESS_VIDEO_DRIVERS = ("offscreen", "dummy")
+
+
+class NoDisplayError(RuntimeError):
+    """The window would open nowhere a person can see it."""
+
+    def __init__(self) -> None:
+        super().__init__(
+            "teleop found no display for its window: run it on a desktop, over `ssh -X`, or headless under a virtual "
+            "X server (`xvfb-run -s '-screen 0 1280x1024x24' python recipes/teleop.py ...`, watched through a VNC "
+            "viewer); set SDL_VIDEODRIVER=dummy to run it without a window on purpose"
+        )
 
 
 class Command(Enum):
@@ -91,10 +106,7 @@ def key_map() -> list[tuple[str, str]]:
     return [
         ("mouse motion", "move the gripper: right = +y (right in agentview), down = +x (towards the camera)"),
         ("right button + vertical motion", "move the gripper up / down (+z / -z)"),
-        *(
-            (f"{pygame.key.name(keys.positive)} / {pygame.key.name(keys.negative)}", keys.meaning)
-            for keys in ROTATION_KEYS
-        ),
+        *((f"{pygame.key.name(keys.positive)} / {pygame.key.name(keys.negative)}", keys.meaning) for keys in ROTATION_KEYS),
         (pygame.key.name(GRIPPER_KEY), "gripper: toggle open / closed (open at episode start)"),
         *((pygame.key.name(key), command.value) for key, command in COMMAND_KEYS.items()),
     ]
@@ -173,9 +185,10 @@ class TeleopSession:
     :meth:`start` begins recording from it and :meth:`step` advances it until the env is done.
     """
 
-    def __init__(
-        self, env: DegradedArmEnv, writer: EpisodeWriter, task_id: int, init_state_id: int, health: np.ndarray
-    ):
+    #: Lines of :meth:`status`.
+    STATUS_LINES = 3
+
+    def __init__(self, env: DegradedArmEnv, writer: EpisodeWriter, task_id: int, init_state_id: int, health: np.ndarray):
         self.env = env
         self.writer = writer
         self.task_id = task_id
@@ -255,7 +268,11 @@ class TeleopSession:
 
 
 class TeleopWindow:
-    """The pygame window: agentview and wrist cameras side by side, status lines, the key map."""
+    """The pygame window: agentview and wrist cameras side by side, status lines, the key map.
+
+    Opening it fails with :class:`NoDisplayError` where no display answers (unless ``SDL_VIDEODRIVER``
+    asks for a headless driver).
+    """
 
     LINE_HEIGHT = 20
     TEXT_COLOUR = (230, 230, 230)
@@ -263,8 +280,15 @@ class TeleopWindow:
 
     MEANING_COLUMN = 230
 
-    def __init__(self, key_map_rows: Sequence[tuple[str, str]], status_lines: int = 3):
+    def __init__(self, key_map_rows: Sequence[tuple[str, str]], status_lines: int):
+        # SDL draws the window's surface through a GL context of its own unless told otherwise; that
+        # context and MuJoCo's offscreen one clash (an X error under EGL, a window stuck on its first
+        # frame under GLFW). Software blits are plenty for two small camera views.
+        os.environ["SDL_FRAMEBUFFER_ACCELERATION"] = "0"
         pygame.display.init()
+        if pygame.display.get_driver() in HEADLESS_VIDEO_DRIVERS and "SDL_VIDEODRIVER" not in os.environ:
+            pygame.display.quit()
+            raise NoDisplayError
         pygame.font.init()
         self._font = pygame.font.Font(None, self.LINE_HEIGHT)
         self._key_map = list(key_map_rows)
@@ -308,33 +332,25 @@ def control_rate_hz(sim: ArmSim) -> int:
     return round(1.0 / (sim.model.opt.timestep * sim.config.physics_steps_per_action))
 
 
-def run_teleop(
-    config: TeleopConfig, poll_events: Callable[[], Iterable[pygame.event.Event]] = pygame.event.get
-) -> None:
+def run_teleop(config: TeleopConfig, poll_events: Callable[[], Iterable[pygame.event.Event]] = pygame.event.get) -> None:
     """Open the window and teleoperate until quit; ``poll_events`` gives each tick's events."""
-    print(key_map_text(), flush=True)
-    env = DegradedArmEnv(config.task_id, image_size=config.image_size)
-    rate = control_rate_hz(env.sim)
-    # Every saved episode is committed at once: a person's demonstration is not played again.
-    recording = RecordingConfig(config.root, fps=rate, image_size=(config.image_size, config.image_size), commit_every=1)
-    window = None
-    try:
-        with EpisodeWriter(recording) as writer:
-            session = TeleopSession(env, writer, config.task_id, config.init_state_id, config.health)
-            controls = TeleopInput(config.mouse_sensitivity)
-            window = TeleopWindow(key_map(), status_lines=len(session.status()))
-            clock = pygame.time.Clock()
-            while _apply_commands(session, controls, poll_events()):
-                session.step(controls.next_action())  # motion while idle is dropped too
-                window.draw(session.images(), session.status())
-                clock.tick(rate)
-            if session.steps:
-                print(f"quit: discarded the unsaved episode ({len(session.steps)} steps)", flush=True)
-            print(f"{writer.num_episodes} episodes in {config.root}", flush=True)
-    finally:
-        if window is not None:
-            window.close()
-        env.close()
+    with closing(TeleopWindow(key_map(), TeleopSession.STATUS_LINES)) as window:  # no display fails here, first
+        print(key_map_text(), flush=True)
+        with closing(DegradedArmEnv(config.task_id, image_size=config.image_size)) as env:
+            rate = control_rate_hz(env.sim)
+            # Every saved episode is committed at once: a person's demonstration is not played again.
+            size = (config.image_size, config.image_size)
+            with EpisodeWriter(RecordingConfig(config.root, fps=rate, image_size=size, commit_every=1)) as writer:
+                session = TeleopSession(env, writer, config.task_id, config.init_state_id, config.health)
+                controls = TeleopInput(config.mouse_sensitivity)
+                clock = pygame.time.Clock()
+                while _apply_commands(session, controls, poll_events()):
+                    session.step(controls.next_action())  # motion while idle is dropped too
+                    window.draw(session.images(), session.status())
+                    clock.tick(rate)
+                if session.steps:
+                    print(f"quit: discarded the unsaved episode ({len(session.steps)} steps)", flush=True)
+                print(f"{writer.num_episodes} episodes in {config.root}", flush=True)
 
 
 def _apply_commands(session: TeleopSession, controls: TeleopInput, events: Iterable[pygame.event.Event]) -> bool:
