@@ -46,7 +46,9 @@ class Xvfb:
         )  # fmt: skip
         os.close(write_end)
         with os.fdopen(read_end) as display_number:
-            self.display = f":{display_number.readline().strip()}"
+            number = display_number.readline().strip()  # written once the server accepts clients
+        assert number, f"Xvfb did not start (exit code {self._process.wait(timeout=10)})"
+        self.display = f":{number}"
         self._framebuffer = directory / "Xvfb_screen0"
 
     def run(self, *args: str) -> str:
