@@ -9,6 +9,7 @@
     python recipes/bc_finetune.py --data.execution_noise 0.3   # record the data with DART noise as well
     python recipes/bc_finetune.py --dagger.policy_first true   # DAgger labels only where the model fails alone
     python recipes/bc_finetune.py --help                  # every setting (hvla/configs/bc_finetune.py)
+    torchrun --nproc_per_node 8 recipes/bc_finetune.py    # DDP over 8 GPUs (docs/paper_scale.md)
 
 It (1) takes the base checkpoint (``--base``, default the one shipped in ``checkpoints/base``),
 (2) records the fine-tuning data with the health-aware expert unless ``--data.path`` is given
@@ -21,6 +22,8 @@ rounds (``hvla.trainers.dagger``) in ``<output>/dagger_round_<i>``, and (5) eval
 health-conditioned on the evaluation init states (healthy + ``--eval.joints`` x the paper's
 levels) and prints the paper's Table 2 (tables and heatmaps under ``<output>/evaluation``; the
 frozen base's episodes are played once per base and kept in ``outputs/eval/bc_finetune``).
+Under ``torchrun`` rank 0 records the data (and each DAgger round's) while the others wait, every
+process trains its shard of each batch, and rank 0 alone evaluates.
 
 Presets (``recipes/configs/bc_finetune/``): ``residual_dagger`` (the defaults: the healthy-anchored
 projector and the health-gated residual on unclipped targets, then two DAgger rounds; not the
@@ -40,6 +43,7 @@ from hvla.configs.bc_finetune import BCFinetuneConfig
 from hvla.data import open_training_dataset
 from hvla.data.caching import base_evaluation_dir, finetune_data_root
 from hvla.data.collection import ensure_dataset
+from hvla.distributed import main_process_first, process_group
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import (
     comparison_table,
@@ -56,26 +60,33 @@ from hvla.trainers.dagger import dagger, describe_action_range, fine_tune
 
 def main(config: BCFinetuneConfig) -> None:
     method = config.method
-    print(f"method: trains {', '.join(method.trainable)}; residual {method.health_residual}, healthy-anchored "
-          f"{method.healthy_anchored}, clipped targets {config.train.clip_action_targets}, {config.dagger.rounds} DAgger round(s)")
     torch.set_num_threads(config.threads)
     if not (config.base / "config.json").is_file():
         raise SystemExit(f"no base checkpoint at {config.base} (missing config.json): "
                          f"make one with `python recipes/pretrain.py --export {config.base}` or pass --base")
 
-    data = config.data.path or ensure_dataset(
-        finetune_data_root(config.data.episodes_per_cell, config.data.healthy_per_task, config.data.execution_noise,
-                           config.base if config.data.policy_first else None, config.data.random_specs()),
-        config.data.plan(),
-        PolicyFirstEpisodes(config.base, device=config.train.device, precision=config.train.precision)
-        if config.data.policy_first else ExpertEpisodes(),
-        workers=config.workers,
-    )
-    dataset = open_training_dataset(data)
-    print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
-    result = fine_tune(config.base, [dataset], method, config.train, config.output, config.logger)
-    result = dagger(config.base, data, config.data.clean_plan(), result, method, config.dagger, config.train,
-                    config.output, config.workers, config.logger)
+    with process_group(config.train.device) as world:
+        if world.is_main:
+            print(f"method: trains {', '.join(method.trainable)}; residual {method.health_residual}, healthy-anchored "
+                  f"{method.healthy_anchored}, clipped targets {config.train.clip_action_targets}, "
+                  f"{config.dagger.rounds} DAgger round(s)")
+        with main_process_first():
+            data = config.data.path or ensure_dataset(
+                finetune_data_root(config.data.episodes_per_cell, config.data.healthy_per_task, config.data.execution_noise,
+                                   config.base if config.data.policy_first else None, config.data.random_specs()),
+                config.data.plan(),
+                PolicyFirstEpisodes(config.base, device=config.train.device, precision=config.train.precision)
+                if config.data.policy_first else ExpertEpisodes(),
+                workers=config.workers,
+            )
+            dataset = open_training_dataset(data)
+        if world.is_main:
+            print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
+        result = fine_tune(config.base, [dataset], method, config.train, config.output, config.logger)
+        result = dagger(config.base, data, config.data.clean_plan(), result, method, config.dagger, config.train,
+                        config.output, config.workers, config.logger)
+    if not world.is_main:
+        return
     print(f"the health-conditioned model: {result.model_dir}")
 
     # A fresh evaluation for this model; the frozen base's episodes come from its cache.

@@ -11,9 +11,12 @@ it first records healthy expert episodes from the training init states (cached u
         --output outputs/pretrain_dart    # warm start on clean + DART-noise demonstrations
     python recipes/pretrain.py --train "include recipes/configs/train/paper.yaml" --data.path /path/to/dataset   # the paper's optimiser
     python recipes/pretrain.py --help                            # every setting (hvla/configs/pretrain.py)
+    torchrun --nproc_per_node 8 recipes/pretrain.py --data.path /path/to/dataset   # DDP over 8 GPUs (docs/paper_scale.md)
 
 The trained model is written to ``<output>/model``; ``--export checkpoints/base`` replaces that
 directory by a copy of it (the small base checkpoint shipped in the repository was made this way).
+Under ``torchrun`` rank 0 records the data while the others wait, every process trains its shard
+of each batch, and rank 0 alone exports and evaluates.
 """
 
 import shutil
@@ -27,6 +30,7 @@ from hvla.configs.pretrain import PretrainConfig
 from hvla.data import load_quantile_stats, open_training_dataset
 from hvla.data.caching import healthy_data_root
 from hvla.data.collection import ensure_dataset
+from hvla.distributed import main_process_first, process_group
 from hvla.evaluation import evaluate_grid, paper_conditions
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
 from hvla.trainers import export_model, train
@@ -44,13 +48,18 @@ def main(config: PretrainConfig) -> None:
         if policy.config != CPU_BASE_CONFIG:
             raise SystemExit(f"--init {config.init} is not a base of this recipe's config (use_health=False, compact backbone)")
     data = config.data
-    root = data.path or ensure_dataset(
-        healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise),
-        data.plan(), ExpertEpisodes(), workers=config.workers,
-    )
-    if config.init is None:
-        policy.set_normalization_stats(load_quantile_stats(root))
-    result = train(policy, open_training_dataset(root), config.train, config.output, trainable=None, logger_type=config.logger)
+    with process_group(config.train.device) as world:
+        with main_process_first():
+            root = data.path or ensure_dataset(
+                healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise),
+                data.plan(), ExpertEpisodes(), workers=config.workers,
+            )
+            dataset = open_training_dataset(root)
+        if config.init is None:
+            policy.set_normalization_stats(load_quantile_stats(root))
+        result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
+    if not world.is_main:
+        return
     print(f"trained {result.steps} steps, final loss {result.final_loss:.4f}; model in {result.model_dir}")
     if config.export is not None:
         print(f"exported to {export_model(result.model_dir, config.export)}")

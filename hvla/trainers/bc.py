@@ -5,6 +5,10 @@ the weights, the optimiser and scheduler state, the RNG state and the loss histo
 run resumed from its last checkpoint ends where an uninterrupted one would. Checkpoints are
 published atomically by ``hvla.trainers.checkpointing``.
 
+Under ``torchrun`` (``hvla.distributed``) each process reads a disjoint shard of every global
+batch, DDP averages the gradients, and the weights end as one process's would with the same
+``batch_size``; rank 0 alone logs and writes checkpoints and the final model.
+
 Layout of ``output_dir``: ``checkpoints/step-XXXXXXX/`` (model + ``trainer_state.pt``),
 ``latest`` (name of the newest checkpoint), ``model/`` (the final model), ``logs/`` (TorchRL
 logger, CSV by default), ``loss_curve.png``.
@@ -26,7 +30,18 @@ from tqdm import tqdm
 from hvla.data import batch_to_tensordict, make_dataloader, read_episode_metadata
 from hvla.data.features import META_SUCCESS
 from hvla.devices import autocast, check_device_flags, cpu_copy, resolve_device
+from hvla.distributed import (
+    barrier,
+    check_launch,
+    current_world,
+    data_parallel,
+    gather_objects,
+    global_batch_loss,
+    gradient_sync,
+    mean_over_ranks,
+)
 from hvla.evaluation.plots import plot_loss_curve
+from hvla.keys import ACTION_IS_PAD_KEY
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives import add_bc_targets, chunk_bc_loss
 from hvla.trainers.checkpointing import check_same_settings, load_checkpoint, save_checkpoint
@@ -41,7 +56,7 @@ class TrainConfig:
 
     # Optimiser steps.
     steps: int = 2000
-    # Frames per micro-batch.
+    # Frames per micro-batch, over all processes (under torchrun each reads batch_size / processes of them).
     batch_size: int = 32
     # Micro-batches per optimiser step (the effective batch is batch_size x grad_accumulation).
     grad_accumulation: int = 1
@@ -61,7 +76,7 @@ class TrainConfig:
     # statistics on degraded data: compensating a weak joint takes larger commands than the
     # healthy data that made those statistics ever used, and a clipped target cannot teach them.
     clip_action_targets: bool = True
-    # Seed of the weights' initialisation and of the batch order.
+    # Seed of the weights' initialisation and of the batch order (process r draws augmentations from seed + r).
     seed: int = 0
     # DataLoader worker processes.
     num_workers: int = 2
@@ -84,6 +99,7 @@ class TrainConfig:
         _require(0 < self.decay_factor <= 1, f"--train.decay_factor must lie in (0, 1], got {self.decay_factor}")
         _require(self.num_workers >= 0, f"--train.num_workers must be >= 0, got {self.num_workers}")
         _require(self.grad_clip is None or self.grad_clip > 0, f"--train.grad_clip must be > 0 or null, got {self.grad_clip}")
+        check_launch(self.device, self.batch_size, "train.")
         check_device_flags(self.device, self.precision, "train.")
 
     @classmethod
@@ -103,14 +119,24 @@ def _require(condition: bool, message: str) -> None:
 
 
 class StepBatchSampler(Sampler[list[int]]):
-    """Batches of a fresh permutation per epoch; batch ``k`` depends only on (seed, k), so it can start anywhere."""
+    """Batches of a fresh permutation per epoch; batch ``k`` depends only on (seed, k), so it can start anywhere.
 
-    def __init__(self, num_items: int, batch_size: int, seed: int, start: int, stop: int) -> None:
+    With ``num_shards`` > 1 it yields shard ``shard`` of each batch (its contiguous
+    ``batch_size / num_shards`` indices): the shards of all processes together are the batch.
+    """
+
+    def __init__(
+        self, num_items: int, batch_size: int, seed: int, start: int, stop: int, shard: int = 0, num_shards: int = 1
+    ) -> None:
         if num_items < batch_size:
             raise ValueError(f"the dataset has {num_items} frames, fewer than one batch of {batch_size}")
+        if batch_size % num_shards or not 0 <= shard < num_shards:
+            raise ValueError(f"a batch of {batch_size} does not split into shard {shard} of {num_shards} equal shards")
         self.num_items, self.batch_size, self.seed = num_items, batch_size, seed
         self.start, self.stop = start, stop
         self.per_epoch = num_items // batch_size
+        self.shard_size = batch_size // num_shards
+        self.shard_offset = shard * self.shard_size
 
     def __len__(self) -> int:
         return max(0, self.stop - self.start)
@@ -121,8 +147,8 @@ class StepBatchSampler(Sampler[list[int]]):
             if index // self.per_epoch != epoch:
                 epoch = index // self.per_epoch
                 permutation = torch.randperm(self.num_items, generator=torch.Generator().manual_seed(self.seed + epoch))
-            offset = (index % self.per_epoch) * self.batch_size
-            yield permutation[offset : offset + self.batch_size].tolist()
+            offset = (index % self.per_epoch) * self.batch_size + self.shard_offset
+            yield permutation[offset : offset + self.shard_size].tolist()
 
 
 @dataclass
@@ -145,13 +171,16 @@ def train(
     ``trainable`` names parameter groups to train (``policy.parameter_groups()``); None trains
     everything. Resumes from ``output_dir/latest`` when it exists (on any device). Warns when a
     dataset holds no successful episode (see :func:`warn_without_successes`). ``policy`` is moved to
-    ``config.device`` and stays there; each batch crosses to it once.
+    ``config.device`` and stays there; each batch crosses to it once. Inside
+    ``hvla.distributed.process_group`` every process calls it alike and trains its shard of each batch.
     """
     output_dir = Path(output_dir)
+    world = current_world()
     device = resolve_device(config.device, "--train.device")
-    warn_without_successes(dataset)
+    if world.is_main:
+        warn_without_successes(dataset)
     output_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(config.seed)
+    torch.manual_seed(config.seed + world.rank)
     policy.to(device)
     if trainable is None:
         parameters = list(policy.parameters())
@@ -165,10 +194,13 @@ def train(
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, config.learning_rate_factor)
     history: list[tuple[int, float]] = []
     step, rng_state = _resume(output_dir, policy, optimizer, scheduler, config, history)
+    model = data_parallel(loss_module)  # after the resume, which loads weights in place
 
-    logger = get_logger(logger_type, logger_name=str(output_dir / "logs"), experiment_name="train")
+    logger = get_logger(logger_type, logger_name=str(output_dir / "logs"), experiment_name="train") if world.is_main else None
     micro = config.grad_accumulation
-    sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, step * micro, config.steps * micro)
+    sampler = StepBatchSampler(
+        len(dataset), config.batch_size, config.seed, step * micro, config.steps * micro, world.rank, world.size
+    )
     # batch_size=1 and shuffle=False are what DataLoader demands alongside a batch_sampler.
     loader = make_dataloader(
         dataset, batch_size=1, shuffle=False, batch_sampler=sampler, num_workers=config.num_workers,
@@ -178,19 +210,22 @@ def train(
     if rng_state is not None:
         torch.set_rng_state(rng_state)
     policy.train()
-    progress = tqdm(total=config.steps, initial=step, desc="training", unit="step")
+    progress = tqdm(total=config.steps, initial=step, desc="training", unit="step", disable=not world.is_main)
     running, micro_done = 0.0, 0
     for batch in batches:
         batch = add_bc_targets(batch_to_tensordict(batch).to(device, non_blocking=True), policy, config.clip_action_targets)
-        with autocast(device, config.precision):
-            loss = loss_module(batch)["loss_bc"]
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
-        (loss / micro).backward()
+        with gradient_sync(model, sync=micro_done + 1 == micro):
+            with autocast(device, config.precision):
+                loss = model(batch)["loss_bc"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
+            loss = global_batch_loss(loss, (~batch[ACTION_IS_PAD_KEY]).sum())
+            (loss / micro).backward()
         running += loss.item() / micro
         micro_done += 1
         if micro_done < micro:
             continue
+        running = mean_over_ranks(running, device)
         if config.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
         optimizer.step()
@@ -198,27 +233,33 @@ def train(
         optimizer.zero_grad(set_to_none=True)
         step += 1
         history.append((step, running))
-        if step % config.log_every == 0 or step == config.steps:
+        if logger is not None and (step % config.log_every == 0 or step == config.steps):
             logger.log_scalar("loss_bc", running, step=step)
             logger.log_scalar("lr", scheduler.get_last_lr()[0], step=step)
         progress.update()
         progress.set_postfix(loss=f"{running:.4f}")
         running, micro_done = 0.0, 0
         if step % config.checkpoint_every == 0 or step == config.steps:
-            state = {
-                "step": step,
-                "config": dataclasses.asdict(config),
-                "optimizer": cpu_copy(optimizer.state_dict()),
-                "scheduler": scheduler.state_dict(),
-                "rng": torch.get_rng_state(),
-                "history": history,
-            }
-            save_checkpoint(output_dir, f"step-{step:07d}", policy, state)
+            rng_by_rank = gather_objects(torch.get_rng_state())
+            if world.is_main:
+                state = {
+                    "step": step,
+                    "config": dataclasses.asdict(config),
+                    "optimizer": cpu_copy(optimizer.state_dict()),
+                    "scheduler": scheduler.state_dict(),
+                    "rng": rng_by_rank[0],
+                    "history": history,
+                }
+                if world.size > 1:
+                    state["rng_by_rank"] = rng_by_rank
+                save_checkpoint(output_dir, f"step-{step:07d}", policy, state)
     progress.close()
     policy.eval()
     model_dir = output_dir / "model"
-    policy.save_pretrained(model_dir)
-    plot_loss_curve(history, output_dir / "loss_curve.png")
+    if world.is_main:
+        policy.save_pretrained(model_dir)
+        plot_loss_curve(history, output_dir / "loss_curve.png")
+    barrier()  # the model is written before any process goes on to read it
     return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
 
 
@@ -238,7 +279,11 @@ def warn_without_successes(dataset: Dataset) -> None:
 
 
 def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, history) -> tuple[int, torch.Tensor | None]:
-    """Load the latest checkpoint into the given objects; returns its step and RNG state."""
+    """Load the latest checkpoint into the given objects; returns its step and this process's RNG state.
+
+    Resumed by another number of processes, rank 0 takes the saved rank 0's state and the others
+    keep their fresh ``seed + rank`` streams.
+    """
 
     def check(state: dict) -> None:
         free = ["steps", "num_workers", "device", "precision"]
@@ -257,5 +302,10 @@ def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, histo
     for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
         group["lr"] = base_lr * config.learning_rate_factor(scheduler.last_epoch)  # the next step's, under this schedule
     history.extend(state["history"])
-    print(f"resuming {output_dir} from step {state['step']}")
-    return int(state["step"]), state["rng"]
+    world = current_world()
+    rng_by_rank = state.get("rng_by_rank", [state["rng"]])
+    if world.is_main:
+        print(f"resuming {output_dir} from step {state['step']}")
+    if len(rng_by_rank) == world.size:
+        return int(state["step"]), rng_by_rank[world.rank]
+    return int(state["step"]), state["rng"] if world.is_main else None

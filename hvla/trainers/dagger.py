@@ -5,6 +5,9 @@ on a list of datasets with the BC trainer. :func:`dagger` repeats it: in each ro
 drives the same plan with the expert labelling every frame (successful episodes only: after a
 failure the expert's waypoint schedule may have moved on while the bowl was never grasped), and a
 fresh copy of the base trains on all the data so far, in ``<output>/dagger_round_<i>``.
+
+Under ``torchrun`` rank 0 records each round's episodes while the other processes wait
+(``hvla.distributed.main_process_first``); then all of them train.
 """
 
 from collections.abc import Sequence
@@ -17,6 +20,7 @@ from hvla.agents.episodes import ExpertLabelledEpisodes, PolicyFirstEpisodes
 from hvla.data import open_training_dataset
 from hvla.data.caching import expert_labelled_data_root
 from hvla.data.collection import EpisodeSpec, ensure_dataset
+from hvla.distributed import current_world, main_process_first
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives import out_of_range_targets
 from hvla.trainers.bc import TrainConfig, TrainResult, train
@@ -82,8 +86,9 @@ def fine_tune(
         raise ValueError(f"the base checkpoint reads {size}x{size} images, the dataset holds {stored}x{stored}")
     dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
     result = train(policy, dataset, train_config, output, trainable=method.trainable, logger_type=logger_type)
-    print(f"fine-tuned {result.steps} steps ({', '.join(method.trainable)}) on {len(dataset)} frames, "
-          f"final loss {result.final_loss:.4f}")
+    if current_world().is_main:
+        print(f"fine-tuned {result.steps} steps ({', '.join(method.trainable)}) on {len(dataset)} frames, "
+              f"final loss {result.final_loss:.4f}")
     return result
 
 
@@ -108,7 +113,9 @@ def dagger(
         labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share, **on_device)
         episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **on_device) if config.policy_first else labelled
         root = expert_labelled_data_root(data, result.model_dir, config.expert_share, config.policy_first)
-        datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers)))
-        print(describe_action_range(base_model, datasets[-1], str(root)))
+        with main_process_first():
+            datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers)))
+        if current_world().is_main:
+            print(describe_action_range(base_model, datasets[-1], str(root)))
         result = fine_tune(base, datasets, method, train_config, output / f"dagger_round_{round_index}", logger_type)
     return result
