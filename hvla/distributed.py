@@ -154,9 +154,10 @@ def global_batch_loss(loss: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     world = current_world()
     if world.size == 1:
         return loss
-    total = count.detach().to(loss.dtype).clone()
+    count = count.detach().to(torch.float32)  # not the loss's dtype: a count in bf16 would round
+    total = count.clone()
     dist.all_reduce(total)
-    return loss * (world.size * count.to(loss.dtype) / total)
+    return loss * (world.size * count / total)
 
 
 def mean_over_ranks(value: float, device: torch.device) -> float:
