@@ -76,7 +76,7 @@ class TrainConfig:
     # statistics on degraded data: compensating a weak joint takes larger commands than the
     # healthy data that made those statistics ever used, and a clipped target cannot teach them.
     clip_action_targets: bool = True
-    # Seed of the weights' initialisation and of the batch order (process r draws augmentations from seed + r).
+    # Seed of the weights' initialisation and of the batch order (process r draws its training noise from seed + r).
     seed: int = 0
     # DataLoader worker processes.
     num_workers: int = 2
