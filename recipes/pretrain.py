@@ -13,9 +13,12 @@ it first records healthy expert episodes from the training init states (cached u
     python recipes/pretrain.py --data.path /path/to/libero_spatial --data.features "include recipes/configs/features/libero.yaml" \
         --data.features.image_size 128 --eval.episodes_per_cell 0   # on LeRobot's LIBERO data (docs/data.md)
     python recipes/pretrain.py --help                            # every setting (hvla/configs/pretrain.py)
+    torchrun --nproc_per_node 8 recipes/pretrain.py --data.path /path/to/dataset   # DDP over 8 GPUs (docs/paper_scale.md)
 
 The trained model is written to ``<output>/model``; ``--export checkpoints/base`` replaces that
 directory by a copy of it (the small base checkpoint shipped in the repository was made this way).
+Under ``torchrun`` rank 0 records the data while the others wait, every process trains its shard
+of each batch, and rank 0 alone exports and evaluates.
 """
 
 import shutil
@@ -29,6 +32,7 @@ from hvla.configs.pretrain import PretrainConfig
 from hvla.data import dataset_quantile_stats, open_training_dataset
 from hvla.data.caching import healthy_data_root
 from hvla.data.collection import ensure_dataset
+from hvla.distributed import main_process_first, process_group
 from hvla.evaluation import evaluate_grid, paper_conditions
 from hvla.modules import CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig
 from hvla.trainers import check_dataset_fits, export_model, train
@@ -46,15 +50,19 @@ def main(config: PretrainConfig) -> None:
         if policy.config != CPU_BASE_CONFIG:
             raise SystemExit(f"--init {config.init} is not a base of this recipe's config (use_health=False, compact backbone)")
     data = config.data
-    root = data.path or ensure_dataset(
-        healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise),
-        data.plan(), ExpertEpisodes(), workers=config.workers,
-    )
-    dataset = open_training_dataset(root, features=data.features)
-    if config.init is None:
-        check_dataset_fits(policy, dataset)  # before its statistics are computed
-        policy.set_normalization_stats(dataset_quantile_stats(dataset))
-    result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
+    with process_group(config.train.device) as world:
+        with main_process_first():
+            root = data.path or ensure_dataset(
+                healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise),
+                data.plan(), ExpertEpisodes(), workers=config.workers,
+            )
+            dataset = open_training_dataset(root, features=data.features)
+        if config.init is None:
+            check_dataset_fits(policy, dataset)  # before its statistics are computed
+            policy.set_normalization_stats(dataset_quantile_stats(dataset))
+        result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
+    if not world.is_main:
+        return
     print(f"trained {result.steps} steps, final loss {result.final_loss:.4f}; model in {result.model_dir}")
     if config.export is not None:
         print(f"exported to {export_model(result.model_dir, config.export)}")
