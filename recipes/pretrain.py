@@ -44,6 +44,7 @@ CPU_BASE_CONFIG = HealthVLAConfig(use_health=False, backbone=CompactBackboneConf
 def main(config: PretrainConfig) -> None:
     torch.set_num_threads(config.threads)
     if config.init is None:
+        torch.manual_seed(config.train.seed)  # the initial weights follow --train.seed too
         policy = HealthConditionedVLA(CPU_BASE_CONFIG)
     else:
         policy = HealthConditionedVLA.from_pretrained(config.init)
