@@ -1,8 +1,10 @@
-"""Refine a health-conditioned BC policy on-policy under random health vectors (PPO or GRPO-style).
+"""Refine a health-conditioned BC policy on-policy under random health vectors: a per-step residual, or chunk-level PPO.
 
-    python recipes/rl_refine.py                                  # the CPU run (RefineConfig's defaults)
+    python recipes/rl_refine.py                                  # residual PPO, the CPU run (ResidualPPOConfig's defaults)
+    python recipes/rl_refine.py --residual.gate_healthy true     # the healthy arm keeps the BC policy exactly
     python recipes/rl_refine.py --config_path recipes/configs/rl_refine/tiny.yaml --eval.episodes_per_cell 0   # a smoke test
-    python recipes/rl_refine.py --refine.advantage gae --refine.shaping_coef 1.0   # PPO + GAE, dense shaping
+    python recipes/rl_refine.py --algorithm chunk_ppo            # the chunk-level baseline (RefineConfig's defaults)
+    python recipes/rl_refine.py --algorithm chunk_ppo --refine.advantage gae --refine.shaping_coef 1.0   # PPO + GAE, dense shaping
     python recipes/rl_refine.py --checkpoint CKPT --output outputs/rl_x --refine.num_envs 8
     python recipes/rl_refine.py --help                           # every setting (hvla/configs/rl_refine.py)
 
@@ -10,12 +12,14 @@ It (1) takes the health-conditioned checkpoint (``--checkpoint``, default the fi
 ``recipes/bc_finetune.py``'s defaults; run that recipe first), (2) evaluates it on a degraded grid
 (evaluation init states from 30, under ``<output>/evaluation``), (3) refines it: every episode
 draws a task, a training init state (0..29) and a health vector (one or two joints, weakness
-uniform in [0.2, 0.95], 10% healthy); one decision is one 8-step chunk; the advantage is
-GRPO-style over groups of rollouts from the same start (``--refine.advantage group``) or GAE with a
-value head (``gae``); ClipPPOLoss updates the Health Projector, the action queries and the RL heads
-(resumable from ``<output>/latest``), (4) evaluates the refined policy on the same grid, prints
-both and writes tables, ``cells.csv`` and heatmaps under ``<output>/evaluation``, and (5) prints
-the measured speed and the wall time projected from it for the CPU run's length.
+uniform in [0.2, 0.95], 10% healthy). ``residual_ppo`` (default) keeps the policy frozen and
+trains a per-step residual on batched arms with GAE and an asymmetric critic (``--residual.*``,
+``hvla.trainers.residual``); ``chunk_ppo`` makes one decision per 8-step chunk, with GRPO-style
+group advantages (``--refine.advantage group``) or GAE with a value head (``gae``), and updates the
+Health Projector, the action queries and the RL heads (``--refine.*``, ``hvla.trainers.rl``). Both
+resume from ``<output>/latest``. (4) It evaluates the refined policy on the same grid, prints both
+and writes tables, ``cells.csv`` and heatmaps under ``<output>/evaluation``, and (5) prints the
+measured speed (for ``chunk_ppo`` with the wall time projected for the CPU run's length).
 """
 
 import pandas as pd
@@ -26,7 +30,8 @@ from hvla.configs import parse_config
 from hvla.configs.rl_refine import RLRefineConfig
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation import (
-    CheckpointAgent,
+    Agent,
+    ResidualAgent,
     comparison_table,
     evaluate_grid,
     paper_conditions,
@@ -35,15 +40,20 @@ from hvla.evaluation import (
 )
 from hvla.keys import CHUNK_SIZE
 from hvla.modules import HealthConditionedVLA
+from hvla.trainers.residual import train_residual
 from hvla.trainers.rl import RefineConfig, refine
 
 
-def evaluate_models(agents: list[CheckpointAgent], config: RLRefineConfig) -> pd.DataFrame:
+def evaluate_models(agents: list[Agent], config: RLRefineConfig) -> pd.DataFrame:
     """Healthy plus every task x joint x paper level, on evaluation init states (resumes under <output>/evaluation)."""
     evaluation = config.eval
     return evaluate_grid(
-        agents, paper_conditions(evaluation.joints, PAPER_WEAKNESS_LEVELS), config.output / "evaluation",
-        episodes_per_cell=evaluation.episodes_per_cell, workers=evaluation.workers, first_init_state=evaluation.first_init_state,
+        agents,
+        paper_conditions(evaluation.joints, PAPER_WEAKNESS_LEVELS),
+        config.output / "evaluation",
+        episodes_per_cell=evaluation.episodes_per_cell,
+        workers=evaluation.workers,
+        first_init_state=evaluation.first_init_state,
     )
 
 
@@ -52,8 +62,10 @@ def print_projection(history: list[dict[str, float]], run: RefineConfig, target:
     collect_s = sum(r["collect_s"] for r in history)
     env_steps = sum(r["env_steps"] for r in history)
     decision_epochs = run.ppo_epochs * sum(r["trained_decisions"] for r in history)
-    print(f"\nmeasured over {len(history)} iteration(s), {run.num_envs} env(s), {torch.get_num_threads()} torch thread(s): "
-          f"{env_steps / collect_s:.1f} env steps/s collecting (policy inference included)")
+    print(
+        f"\nmeasured over {len(history)} iteration(s), {run.num_envs} env(s), {torch.get_num_threads()} torch thread(s): "
+        f"{env_steps / collect_s:.1f} env steps/s collecting (policy inference included)"
+    )
     if decision_epochs == 0:
         print("no update was measured (every group was uniform): measure with more iterations or --refine.advantage gae")
         return
@@ -61,9 +73,11 @@ def print_projection(history: list[dict[str, float]], run: RefineConfig, target:
     max_decisions = -(-target.max_episode_steps // CHUNK_SIZE)
     per_episode = target.max_episode_steps * collect_s / env_steps + max_decisions * target.ppo_epochs * per_decision_epoch
     hours = target.iterations * target.episodes_per_iteration * per_episode / 3600
-    print(f"{per_decision_epoch * 1e3:.0f} ms per decision and PPO epoch updating; projected for {target.iterations} "
-          f"iterations x {target.episodes_per_iteration} episodes, {target.ppo_epochs} PPO epochs: "
-          f"at most {per_episode:.1f} s per episode, {hours:.1f} h")
+    print(
+        f"{per_decision_epoch * 1e3:.0f} ms per decision and PPO epoch updating; projected for {target.iterations} "
+        f"iterations x {target.episodes_per_iteration} episodes, {target.ppo_epochs} PPO epochs: "
+        f"at most {per_episode:.1f} s per episode, {hours:.1f} h"
+    )
 
 
 def training_summary(history: list[dict[str, float]]) -> str:
@@ -71,11 +85,14 @@ def training_summary(history: list[dict[str, float]]) -> str:
     half = len(history) // 2
 
     def success(records: list[dict[str, float]]) -> float:
+        records = [r for r in records if r["episodes"]]
         return 100 * sum(r["success_rate"] * r["episodes"] for r in records) / max(1, sum(r["episodes"] for r in records))
 
     kl = pd.Series([r["kl_approx"] for r in history if "kl_approx" in r], dtype=float)
-    return (f"training success {success(history[:half]):.1f}% (first half) -> {success(history[half:]):.1f}% (second half); "
-            f"log-std {history[0]['log_std']:.2f} -> {history[-1]['log_std']:.2f}; median approximate KL {kl.median():.3f}")
+    return (
+        f"training success {success(history[:half]):.1f}% (first half) -> {success(history[half:]):.1f}% (second half); "
+        f"log-std {history[0]['log_std']:.2f} -> {history[-1]['log_std']:.2f}; median approximate KL {kl.median():.3f}"
+    )
 
 
 def main(config: RLRefineConfig) -> None:
@@ -86,20 +103,31 @@ def main(config: RLRefineConfig) -> None:
     if config.eval.enabled:
         evaluate_models([bc], config)
 
-    result = refine(policy, config.refine, config.output, trainable=config.trainable, logger_type=config.logger)
-    print(f"refined {result.iterations} iterations; last training success rate {100 * result.history[-1]['success_rate']:.1f}%; "
-          f"model in {result.model_dir}")
+    if config.algorithm == "residual_ppo":
+        result = train_residual(policy, config.residual, config.output, logger_type=config.logger)
+        refined: Agent = ResidualAgent(bc, result.residual_dir, "rl")
+        print(f"trained the residual {result.iterations} iterations; residual in {result.residual_dir}")
+    else:
+        result = refine(policy, config.refine, config.output, trainable=config.trainable, logger_type=config.logger)
+        refined = config.eval.agent(result.model_dir, "rl")
+        print(f"refined {result.iterations} iterations; model in {result.model_dir}")
     print(training_summary(result.history))
 
     if config.eval.enabled:
-        records = evaluate_models([bc, config.eval.agent(result.model_dir, "rl")], config)
+        records = evaluate_models([bc, refined], config)
         write_report(records, config.output / "evaluation", ["bc", "rl"], PAPER_WEAKNESS_LEVELS, config.eval.joints)
         print(f"tables, cells.csv and heatmaps: {config.output / 'evaluation'}")
         print(to_markdown(comparison_table(records, ["bc", "rl"], PAPER_WEAKNESS_LEVELS, config.eval.joints)))
         degraded = records[records["condition"] != "healthy"].groupby("model")["success"]
         rates, counts = degraded.mean() * 100, degraded.size()
         print(f"degraded grid: bc {rates['bc']:.1f}% -> rl {rates['rl']:.1f}% ({counts['rl']} episodes each)")
-    print_projection(result.history, config.refine, config.projection_target())
+    if config.algorithm == "chunk_ppo":
+        print_projection(result.history, config.refine, config.projection_target())
+    else:
+        steps, seconds = sum(r["env_steps"] for r in result.history), sum(r["collect_s"] for r in result.history)
+        print(
+            f"collected {steps} env steps at {steps / seconds:.0f} env steps/s ({config.residual.num_envs} arms, chunk policy included)"
+        )
 
 
 if __name__ == "__main__":

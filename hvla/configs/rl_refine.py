@@ -8,7 +8,11 @@ from pathlib import Path
 from hvla.configs import EvalConfig, require
 from hvla.health import NUM_JOINTS
 from hvla.modules import PAPER_TRAINABLE_GROUPS
+from hvla.trainers.residual import ResidualPPOConfig
 from hvla.trainers.rl import RefineConfig
+
+#: ``--algorithm``: a per-step residual on the frozen policy (PPO), or chunk-level PPO / GRPO on the policy itself.
+ALGORITHMS = ("residual_ppo", "chunk_ppo")
 
 #: The shipped health-conditioned model: ``recipes/bc_finetune.py`` on its defaults (docs/results.md).
 BC_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "health_residual_dagger"
@@ -26,10 +30,14 @@ class RefineEvalConfig(EvalConfig):
 
 @dataclass
 class RLRefineConfig:
-    """Refine a health-conditioned BC policy on-policy under random health vectors (PPO or GRPO-style)."""
+    """Refine a health-conditioned BC policy on-policy under random health vectors: a per-step residual (PPO),
+    or the chunk-level baseline (PPO or GRPO-style)."""
 
     # The health-conditioned BC checkpoint (made by `python recipes/bc_finetune.py`).
     checkpoint: Path = BC_CHECKPOINT
+    # residual_ppo (a per-step residual on the frozen policy, --residual.*) or chunk_ppo (the chunk-level baseline, --refine.*).
+    algorithm: str = "residual_ppo"
+    residual: ResidualPPOConfig = field(default_factory=ResidualPPOConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     # Policy parameter groups that train (the RL heads always do).
     trainable: tuple[str, ...] = PAPER_TRAINABLE_GROUPS
@@ -43,25 +51,37 @@ class RLRefineConfig:
 
     def __post_init__(self) -> None:
         self.trainable = tuple(self.trainable)
+        require(self.algorithm in ALGORITHMS, f"--algorithm must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
         refine = self.refine
         for name in ("iterations", "episodes_per_iteration", "ppo_epochs", "minibatch_size", "max_episode_steps", "num_envs"):
             require(getattr(refine, name) >= 1, f"--refine.{name} must be >= 1, got {getattr(refine, name)}")
         for name in ("lr", "critic_lr"):
             require(getattr(refine, name) > 0, f"--refine.{name} must be > 0, got {getattr(refine, name)}")
         low, high = refine.weakness
-        require(0.0 <= low <= high <= 1.0,
-                f"--refine.weakness must be [low, high] with 0 <= low <= high <= 1, got {list(refine.weakness)}")
+        require(
+            0.0 <= low <= high <= 1.0,
+            f"--refine.weakness must be [low, high] with 0 <= low <= high <= 1, got {list(refine.weakness)}",
+        )
         bad = [n for n in refine.num_degraded if n not in range(1, NUM_JOINTS + 1)]
-        require(bool(refine.num_degraded) and not bad,
-                f"--refine.num_degraded must be counts in 1..{NUM_JOINTS}, got {list(refine.num_degraded)}")
-        require(0.0 <= refine.healthy_probability <= 1.0,
-                f"--refine.healthy_probability must lie in [0, 1], got {refine.healthy_probability}")
+        require(
+            bool(refine.num_degraded) and not bad,
+            f"--refine.num_degraded must be counts in 1..{NUM_JOINTS}, got {list(refine.num_degraded)}",
+        )
+        require(
+            0.0 <= refine.healthy_probability <= 1.0,
+            f"--refine.healthy_probability must lie in [0, 1], got {refine.healthy_probability}",
+        )
         require(self.threads >= 1, f"--threads must be >= 1, got {self.threads}")
         manifest = self.checkpoint / "config.json"
-        require(manifest.is_file(), f"--checkpoint {self.checkpoint}: no checkpoint there (missing config.json); make the "
-                                    f"default one with `python recipes/bc_finetune.py`, or pass another")
-        require(json.loads(manifest.read_text())["config"]["use_health"],
-                f"--checkpoint {self.checkpoint} is health-blind; refine a health-conditioned one (recipes/bc_finetune.py)")
+        require(
+            manifest.is_file(),
+            f"--checkpoint {self.checkpoint}: no checkpoint there (missing config.json); make the "
+            f"default one with `python recipes/bc_finetune.py`, or pass another",
+        )
+        require(
+            json.loads(manifest.read_text())["config"]["use_health"],
+            f"--checkpoint {self.checkpoint} is health-blind; refine a health-conditioned one (recipes/bc_finetune.py)",
+        )
 
     def projection_target(self) -> RefineConfig:
         """This run's settings at the CPU run's length (``RefineConfig``'s defaults), with whole groups per iteration."""
@@ -70,6 +90,10 @@ class RLRefineConfig:
         if self.refine.advantage == "group":
             episodes = -(-episodes // self.refine.group_size) * self.refine.group_size
         return dataclasses.replace(
-            self.refine, iterations=cpu.iterations, episodes_per_iteration=episodes,
-            max_episode_steps=cpu.max_episode_steps, ppo_epochs=cpu.ppo_epochs, minibatch_size=cpu.minibatch_size,
+            self.refine,
+            iterations=cpu.iterations,
+            episodes_per_iteration=episodes,
+            max_episode_steps=cpu.max_episode_steps,
+            ppo_epochs=cpu.ppo_epochs,
+            minibatch_size=cpu.minibatch_size,
         )

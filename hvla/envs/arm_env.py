@@ -261,10 +261,11 @@ class DegradedArmEnv(EnvBase):
         unbatch = (lambda x: x[0]) if not self.batch_size else (lambda x: x)
         health = torch.from_numpy(np.stack([sim.health for sim in self.sims]).astype(np.float32))
         episodes = torch.from_numpy(self._episodes.copy())
+        # On the env's device, as the rest: a partial reset merges it with the previous step's value.
         if len(set(self._instructions)) == 1:  # one shared value: much cheaper for TorchRL to carry
-            instruction = NonTensorData(self._instructions[0], batch_size=self.batch_size)
+            instruction = NonTensorData(self._instructions[0], batch_size=self.batch_size, device=self.device)
         else:
-            instruction = NonTensorStack(*(NonTensorData(text) for text in self._instructions))
+            instruction = NonTensorStack(*(NonTensorData(text, device=self.device) for text in self._instructions))
         out = TensorDict(
             {
                 "observation": {

@@ -6,6 +6,8 @@
   ``PRIVILEGED_STATE_KEY`` (for an asymmetric critic and reward shaping; never for the policy).
 - :func:`make_refine_env`: one or several envs executing whole 8-step chunks with
   ``MultiAction``, rendering only where the policy looks.
+- :func:`make_residual_env`: one batched env stepping single actions (a per-step residual acts at
+  every step, the chunk policy looks only at chunk starts).
 """
 
 from collections.abc import Sequence
@@ -15,7 +17,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Unbounded
-from torchrl.envs import Compose, EnvBase, MultiAction, ParallelEnv, Transform, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, MultiAction, ParallelEnv, Transform, TransformedEnv
 
 from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.health_transforms import HealthDistribution, HealthDraw, HealthSampler, RandomHealth
@@ -34,7 +36,8 @@ class EpisodeStarts(HealthSampler):
     Each start is used ``repeats`` times in a row (the rollouts of one GRPO group); it is written
     as ``task_id``, ``init_state_id`` and ``health`` into the reset TensorDict, and a drawn onset
     applies as in any :class:`~hvla.envs.HealthSampler`. Init states must come from the training
-    split (``hvla.envs.tasks.TRAIN_INIT_STATES``). One per unbatched env (``ParallelEnv`` workers).
+    split (``hvla.envs.tasks.TRAIN_INIT_STATES``). On a batched env (``num_envs=N``) each row
+    being reset draws the next start.
     """
 
     def __init__(
@@ -56,20 +59,31 @@ class EpisodeStarts(HealthSampler):
         self.rng = np.random.default_rng(seed)
         self._start: tuple[int, int, HealthDraw] | None = None
         self._uses_left = 0
+        self._episodes = np.zeros((0, 2), dtype=np.int64)  # task_id, init_state_id per row
+        self._drawn: list[tuple[int, int]] = []
 
     def draw(self) -> HealthDraw:
         if self._uses_left == 0:
             self._start = (int(self.rng.choice(self.tasks)), int(self.rng.choice(self.init_states)), self.health.draw())
             self._uses_left = self.repeats
         self._uses_left -= 1
+        self._drawn.append(self._start[:2])
         return self._start[2]
 
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase:
-        if self.parent.batch_size:
-            raise ValueError("EpisodeStarts needs an unbatched env (batch_size []): give each ParallelEnv worker its own")
-        tensordict = super()._reset_env_preprocess(tensordict)
-        task_id, init_state_id, _ = self._start
-        return tensordict.update({"task_id": torch.tensor(task_id), "init_state_id": torch.tensor(init_state_id)})
+        batch = self.parent.batch_size
+        rows = batch.numel()
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        resetting = (
+            np.ones(rows, dtype=bool) if reset is None or len(self._episodes) != rows else reset.reshape(rows).cpu().numpy()
+        )
+        if len(self._episodes) != rows:
+            self._episodes = np.zeros((rows, 2), dtype=np.int64)
+        self._drawn.clear()
+        tensordict = super()._reset_env_preprocess(tensordict)  # one draw per row being reset, in row order
+        self._episodes[resetting] = self._drawn
+        episodes = torch.from_numpy(self._episodes.copy()).reshape(*batch, 2)
+        return tensordict.update({"task_id": episodes[..., 0], "init_state_id": episodes[..., 1]})
 
 
 class PrivilegedState(Transform):
@@ -80,9 +94,11 @@ class PrivilegedState(Transform):
 
     def _read(self) -> torch.Tensor:
         env: DegradedArmEnv = self.parent.base_env
-        data = env.sim.data
-        progress = env.elapsed_steps / env.max_episode_steps
-        return torch.tensor([*data.body(TARGET_BOWL).xpos, *data.body("plate").xpos, progress], dtype=torch.float32)
+        progress = np.atleast_1d(env.elapsed_steps) / env.max_episode_steps
+        rows = [
+            [*sim.data.body(TARGET_BOWL).xpos, *sim.data.body("plate").xpos, p] for sim, p in zip(env.sims, progress, strict=True)
+        ]
+        return torch.tensor(rows, dtype=torch.float32).reshape(*env.batch_size, PRIVILEGED_STATE_DIM)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return tensordict_reset.set(PRIVILEGED_STATE_KEY, self._read())
@@ -91,7 +107,8 @@ class PrivilegedState(Transform):
         return next_tensordict.set(PRIVILEGED_STATE_KEY, self._read())
 
     def transform_observation_spec(self, observation_spec):
-        observation_spec[PRIVILEGED_STATE_KEY] = Unbounded((PRIVILEGED_STATE_DIM,), dtype=torch.float32)
+        shape = (*observation_spec.shape, PRIVILEGED_STATE_DIM)
+        observation_spec[PRIVILEGED_STATE_KEY] = Unbounded(shape, dtype=torch.float32)
         return observation_spec
 
 
@@ -130,6 +147,25 @@ def make_refine_env(
     step: the cameras render there (``render_every=chunk_size``) and nowhere else.
     """
     factories = [
-        RefineEnvFactory(health, image_size, (*seed, worker), repeats, max_episode_steps, chunk_size) for worker in range(num_envs)
+        RefineEnvFactory(health, image_size, (*seed, worker), repeats, max_episode_steps, chunk_size)
+        for worker in range(num_envs)
     ]
     return factories[0]() if num_envs == 1 else ParallelEnv(num_envs, factories)
+
+
+def make_residual_env(
+    num_envs: int,
+    health: HealthDistribution,
+    image_size: int,
+    seed: Sequence[int],
+    max_episode_steps: int = 220,
+    chunk_size: int = CHUNK_SIZE,
+) -> TransformedEnv:
+    """A batched env (``num_envs`` arms in this process) stepping one action at a time, with random starts.
+
+    Each row's cameras render at its episode's chunk starts (``render_every=chunk_size``), where
+    the frozen chunk policy looks; ``InitTracker`` marks the resets it re-plans at.
+    """
+    env = DegradedArmEnv(num_envs=num_envs, image_size=image_size, max_episode_steps=max_episode_steps, render_every=chunk_size)
+    starts = EpisodeStarts(RandomHealth(health, seed=[*seed, 0]), seed=[*seed, 1])
+    return TransformedEnv(env, Compose(starts, PrivilegedState(), InitTracker()))

@@ -20,9 +20,11 @@ from torchrl.envs import EnvBase
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.devices import OnDevice, check_precision, resolve_device
+from hvla.io import file_digest
 from hvla.keys import CAMERAS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig, weights_digest
 from hvla.modules.policy import CONFIG_FILE
+from hvla.modules.residual import BASE_ACTION_KEY, CHUNK_STEP_KEY, RESIDUAL_WEIGHTS_FILE, load_residual, make_residual_policy
 
 
 class Agent(Protocol):
@@ -106,7 +108,9 @@ class CheckpointAgent:
         object.__setattr__(self, "config", config)
         object.__setattr__(self, "image_size", config.backbone.image_size)
         if self.execute_steps is not None and not 1 <= self.execute_steps <= config.head.chunk_size:
-            raise ValueError(f"checkpoint {self.checkpoint}: execute_steps must lie in 1..{config.head.chunk_size}, got {self.execute_steps}")
+            raise ValueError(
+                f"checkpoint {self.checkpoint}: execute_steps must lie in 1..{config.head.chunk_size}, got {self.execute_steps}"
+            )
         object.__setattr__(self, "render_every", self.execute_steps or config.head.chunk_size)
         device = resolve_device(self.device, "device")
         check_precision(self.precision, device, "precision")
@@ -119,15 +123,65 @@ class CheckpointAgent:
     def identity(self) -> dict[str, Any]:
         """The weights, config and re-planning; the device type and precision too where they are not the CPU at
         fp32 (other kernels and bf16 change outcomes; records made on the CPU keep their ids)."""
-        identity = {"agent": "checkpoint", "weights": self.weights, "config": self.config.to_dict(), "execute_steps": self.render_every}
+        identity = {
+            "agent": "checkpoint",
+            "weights": self.weights,
+            "config": self.config.to_dict(),
+            "execute_steps": self.render_every,
+        }
         device_type = torch.device(self.device).type
         if (device_type, self.precision) != ("cpu", "fp32"):
             identity.update(device=device_type, precision=self.precision)
         return identity
 
-    def build(self, env: EnvBase) -> TensorDictModuleBase:
+    def build(self, env: EnvBase, **keys: Any) -> TensorDictModuleBase:
+        """The checkpoint's chunks executed per step; ``keys`` go to :class:`~hvla.modules.ChunkedPolicy` (e.g. ``action_key``)."""
         policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights)
-        return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps)
+        return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, **keys)
+
+
+@dataclass(frozen=True)
+class ResidualAgent:
+    """A checkpoint's chunks with a trained per-step residual on top (``hvla.modules.residual``), deterministic (u = loc).
+
+    ``weights`` is the digest of the residual's weights found at construction.
+    """
+
+    base: CheckpointAgent
+    residual: Path
+    name: str = ""
+    weights: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        residual = Path(self.residual).resolve()
+        weights = residual / RESIDUAL_WEIGHTS_FILE
+        if not weights.is_file():
+            raise FileNotFoundError(f"residual {self.residual}: no {RESIDUAL_WEIGHTS_FILE} (not a save_residual directory)")
+        object.__setattr__(self, "residual", residual)
+        object.__setattr__(self, "name", self.name or f"{self.base.name}+residual")
+        object.__setattr__(self, "weights", file_digest(weights))
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.base.cameras
+
+    @property
+    def image_size(self) -> int:
+        return self.base.image_size
+
+    @property
+    def render_every(self) -> int:
+        return self.base.render_every
+
+    def describe(self) -> str:
+        return f"{self.base.describe()} + residual {self.residual} (weights {self.weights})"
+
+    def identity(self) -> dict[str, Any]:
+        return {"agent": "residual", "base": self.base.identity(), "residual_weights": self.weights}
+
+    def build(self, env: EnvBase) -> TensorDictModuleBase:
+        chunks = self.base.build(env, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
+        return make_residual_policy(chunks, load_residual(self.residual), explore=False)
 
 
 def parse_checkpoint(

@@ -59,9 +59,7 @@ def plot_heatmap(matrix: pd.DataFrame, title: str, path: Path, difference: bool 
     height, width = values.shape
     figure, axes = plt.subplots(figsize=(max(5.0, 0.55 * width + 2.5), max(3.0, 0.42 * height + 1.6)))
     colormap = plt.get_cmap("RdBu" if difference else "viridis").with_extremes(bad="lightgrey")
-    image = axes.imshow(
-        np.ma.masked_invalid(values), cmap=colormap, vmin=-1.0 if difference else 0.0, vmax=1.0, aspect="auto"
-    )
+    image = axes.imshow(np.ma.masked_invalid(values), cmap=colormap, vmin=-1.0 if difference else 0.0, vmax=1.0, aspect="auto")
     font = 7 if width > 12 else 9
     for (row, column), value in np.ndenumerate(values):
         if np.isfinite(value):
@@ -121,6 +119,33 @@ def plot_learning_curve(history: list[dict[str, float]], path: Path) -> None:
         loss.legend()
     else:
         loss.set_title("no update yet: every group was uniform", fontsize=9)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def plot_success_curve(history: list[dict[str, float]], path: Path) -> None:
+    """Success rate of the exploring policy (episodes ending in each iteration) against env steps and wall time, as a PNG."""
+    records = [record for record in history if record["episodes"]]
+    if not records:
+        return
+    success = [100 * record["success_rate"] for record in records]
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
+    for axis, x, label in (
+        (axes[0], [record["total_env_steps"] for record in records], "env steps"),
+        (axes[1], [record["wall_s"] / 60 for record in records], "wall time (min)"),
+    ):
+        axis.plot(x, success, marker=".", alpha=0.4)
+        window = max(1, len(success) // 10)
+        smooth = [
+            sum(success[max(0, i - window + 1) : i + 1]) / len(success[max(0, i - window + 1) : i + 1])
+            for i in range(len(success))
+        ]
+        axis.plot(x, smooth, label=f"running mean ({window} iterations)")
+        axis.set_xlabel(label)
+        axis.set_ylim(-2, 102)
+    axes[0].set_ylabel("training success rate (%)")
+    axes[0].legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)

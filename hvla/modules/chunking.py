@@ -21,6 +21,8 @@ class ChunkedPolicy(TensorDictModuleBase):
     ``InitTracker``) or that have executed ``execute_steps`` actions of their chunk (default: the
     whole chunk, as the paper), and writes the next action of each row's chunk to ``action_key``.
     A shorter ``execute_steps`` re-plans more often: more closed-loop, more policy calls.
+    ``step_key``, if given, receives each row's index (int64) of that action within its chunk
+    (what a per-step residual on top of the chunk reads).
     """
 
     def __init__(
@@ -30,15 +32,16 @@ class ChunkedPolicy(TensorDictModuleBase):
         action_key: NestedKey = ACTION_KEY,
         init_key: NestedKey = "is_init",
         execute_steps: int | None = None,
+        step_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
         if execute_steps is not None and execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
         self.policy = policy
         self.execute_steps = execute_steps
-        self.chunk_key, self.action_key, self.init_key = chunk_key, action_key, init_key
+        self.chunk_key, self.action_key, self.init_key, self.step_key = chunk_key, action_key, init_key, step_key
         self.in_keys = [*policy.in_keys, init_key]
-        self.out_keys = [action_key]
+        self.out_keys = [action_key] if step_key is None else [action_key, step_key]
         self._chunk: torch.Tensor | None = None
         self._next: torch.Tensor | None = None
 
@@ -66,6 +69,8 @@ class ChunkedPolicy(TensorDictModuleBase):
                 self._next[replan] = 0
         index = self._next.reshape(*batch, 1, 1).expand(*batch, 1, self._chunk.shape[-1])
         tensordict.set(self.action_key, self._chunk.gather(len(batch), index).squeeze(len(batch)))
+        if self.step_key is not None:
+            tensordict.set(self.step_key, self._next.clone())
         self._next = self._next + 1
         return tensordict
 

@@ -7,3 +7,12 @@ refine:
   max_episode_steps: 16
   ppo_epochs: 2
   minibatch_size: 4
+residual:
+  iterations: 2
+  num_envs: 2
+  steps_per_env: 16
+  max_episode_steps: 24
+  ppo_epochs: 2
+  minibatch_size: 16
+  hidden_dim: 32
+  critic_hidden_dim: 32

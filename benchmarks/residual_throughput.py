@@ -1,0 +1,79 @@
+"""Env steps/s of residual-PPO collection: the residual alone between chunk starts, and the whole pipeline.
+
+    python benchmarks/residual_throughput.py --num_envs 16 --steps 256
+
+Two numbers, on one thread, through TorchRL's ``Collector`` on one batched env
+(``hvla.envs.refine.make_residual_env``):
+
+- *residual alone*: the residual's MLP acting on the batched arms with no camera (what runs
+  between chunk starts: the chunk policy's plan is fixed, nothing renders);
+- *with the chunk policy*: the shipped checkpoint plans from two rendered cameras at each row's
+  chunk starts, the residual acts at every step (what training collects).
+"""
+
+import argparse
+import time
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType
+
+import hvla  # noqa: F401  (headless rendering)
+from hvla.configs.rl_refine import BC_CHECKPOINT
+from hvla.envs import DegradedArmEnv
+from hvla.envs.health_transforms import HealthDistribution
+from hvla.envs.refine import make_residual_env
+from hvla.keys import ACTION_DIM
+from hvla.modules import ChunkedPolicy, HealthConditionedVLA
+from hvla.modules.residual import BASE_ACTION_KEY, CHUNK_STEP_KEY, ResidualActor, make_residual_policy
+
+
+class FixedPlan(torch.nn.Module):
+    """A constant base action and step index: the chunk's plan, already made."""
+
+    def forward(self, health: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.zeros(*health.shape[:-1], ACTION_DIM), torch.zeros(health.shape[:-1], dtype=torch.long)
+
+
+def steps_per_second(env, policy, num_envs: int, steps: int) -> float:
+    """Env steps/s over ``steps`` steps per arm, after one warm-up batch."""
+    collector = Collector(env, policy, frames_per_batch=num_envs * 16, total_frames=-1, exploration_type=ExplorationType.RANDOM)
+    batches = iter(collector)
+    next(batches)
+    started, collected = time.perf_counter(), 0
+    while collected < num_envs * steps:
+        collected += next(batches).numel()
+    rate = collected / (time.perf_counter() - started)
+    collector.shutdown()
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--num_envs", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=256, help="steps per arm measured")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    actor = ResidualActor()
+
+    plan = TensorDictModule(FixedPlan(), in_keys=[("observation", "health")], out_keys=[BASE_ACTION_KEY, CHUNK_STEP_KEY])
+    env = TransformedEnv(DegradedArmEnv(num_envs=args.num_envs, cameras=()), InitTracker())
+    alone = steps_per_second(env, make_residual_policy(plan, actor, explore=True), args.num_envs, args.steps)
+    print(f"residual alone (no rendering), {args.num_envs} arms: {alone:.0f} env steps/s")
+
+    policy = HealthConditionedVLA.from_pretrained(BC_CHECKPOINT).eval()
+    env = make_residual_env(
+        args.num_envs,
+        HealthDistribution(num_degraded=(1, 2), weakness=(0.2, 0.95), continuous=True),
+        policy.config.backbone.image_size,
+        (0,),
+    )
+    chunks = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
+    full = steps_per_second(env, make_residual_policy(chunks, actor, explore=True), args.num_envs, args.steps)
+    print(f"with the chunk policy (2 cameras rendered at chunk starts), {args.num_envs} arms: {full:.0f} env steps/s")
+
+
+if __name__ == "__main__":
+    main()
