@@ -81,6 +81,9 @@ def test_a_bad_flag_stops_the_recipe_at_parse_time_naming_the_flag(config_class,
         (["--eval.episodes_per_cell", "21"], "--eval.first_init_state with --eval.episodes_per_cell"),
         (["--refine.device", "tpu"], "--refine.device must be"),
         (["--refine.precision", "int8"], "--refine.precision must be one of"),
+        (["--algorithm", "sac"], "--algorithm must be one of"),
+        (["--residual.scale", "0"], "residual scale must lie in"),
+        (["--residual.steps_per_env", "0"], "--residual.steps_per_env must be >= 1"),
     ],
 )
 def test_rl_refine_refuses_bad_settings_before_its_first_evaluation(health_checkpoint, args, message):

@@ -19,6 +19,7 @@ from hvla.data.caching import (
 from hvla.evaluation.stats import DEGRADED_POOL, differences_beyond_noise
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.trainers import RefineConfig, TrainConfig, export_model
+from hvla.trainers.residual import ResidualPPOConfig
 
 PRESETS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
 
@@ -80,7 +81,7 @@ def test_rl_refine_tiny_preset_is_refine_config_tiny(tmp_path):
     checkpoint.mkdir()
     (checkpoint / "config.json").write_text('{"config": {"use_health": true}}')
     config = parse_config(RLRefineConfig, ["--checkpoint", str(checkpoint), "--config_path", str(PRESETS / "rl_refine/tiny.yaml")])
-    assert config.refine == RefineConfig.tiny()
+    assert config.refine == RefineConfig.tiny() and config.residual == ResidualPPOConfig.tiny()
 
 
 def test_cache_names_follow_the_plan_and_the_checkpoint(tmp_path):

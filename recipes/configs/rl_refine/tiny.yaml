@@ -1,5 +1,5 @@
-# A smoke test of the whole pipeline in seconds (RefineConfig.tiny()): two iterations of four
-# 16-step episodes. Add --eval.episodes_per_cell 0 to skip the evaluations.
+# A smoke test of the whole pipeline in seconds (ResidualPPOConfig.tiny() and RefineConfig.tiny()): two iterations
+# of 2 arms x 16 steps for residual_ppo, of four 16-step episodes for --algorithm chunk_ppo. Add --eval.episodes_per_cell 0 to skip the evaluations.
 refine:
   iterations: 2
   episodes_per_iteration: 4
@@ -16,3 +16,4 @@ residual:
   minibatch_size: 16
   hidden_dim: 32
   critic_hidden_dim: 32
+  checkpoint_every: 1
