@@ -1,10 +1,10 @@
 """Refine a health-conditioned BC policy on-policy under random health vectors: a per-step residual, or chunk-level PPO.
 
-    python recipes/rl_refine.py                                  # residual PPO, the CPU run (ResidualPPOConfig's defaults)
-    python recipes/rl_refine.py --residual.gate_healthy true     # the healthy arm keeps the BC policy exactly
+    python recipes/rl_refine.py                                  # chunk-level PPO / GRPO, the CPU run (RefineConfig's defaults)
+    python recipes/rl_refine.py --refine.advantage gae --refine.shaping_coef 1.0   # PPO + GAE, dense shaping
+    python recipes/rl_refine.py --algorithm residual_ppo         # a per-step residual on the frozen policy (ResidualPPOConfig)
+    python recipes/rl_refine.py --algorithm residual_ppo --residual.gate_healthy true   # the healthy arm keeps BC exactly
     python recipes/rl_refine.py --config_path recipes/configs/rl_refine/tiny.yaml --eval.episodes_per_cell 0   # a smoke test
-    python recipes/rl_refine.py --algorithm chunk_ppo            # the chunk-level baseline (RefineConfig's defaults)
-    python recipes/rl_refine.py --algorithm chunk_ppo --refine.advantage gae --refine.shaping_coef 1.0   # PPO + GAE, dense shaping
     python recipes/rl_refine.py --checkpoint CKPT --output outputs/rl_x --refine.num_envs 8
     python recipes/rl_refine.py --help                           # every setting (hvla/configs/rl_refine.py)
 
@@ -12,15 +12,17 @@ It (1) takes the health-conditioned checkpoint (``--checkpoint``, default the fi
 ``recipes/bc_finetune.py``'s defaults; run that recipe first), (2) evaluates it on a degraded grid
 (evaluation init states from 30, under ``<output>/evaluation``), (3) refines it: every episode
 draws a task, a training init state (0..29) and a health vector (one or two joints, weakness
-uniform in [0.2, 0.95], 10% healthy). ``residual_ppo`` (default) keeps the policy frozen and
+uniform in [0.2, 0.95], 10% healthy). ``residual_ppo`` keeps the policy frozen and
 trains a per-step residual on batched arms with GAE and an asymmetric critic (``--residual.*``,
-``hvla.trainers.residual``); ``chunk_ppo`` makes one decision per 8-step chunk, with GRPO-style
+``hvla.trainers.residual``); ``chunk_ppo`` (default) makes one decision per 8-step chunk, with GRPO-style
 group advantages (``--refine.advantage group``) or GAE with a value head (``gae``), and updates the
 Health Projector, the action queries and the RL heads (``--refine.*``, ``hvla.trainers.rl``). Both
 resume from ``<output>/latest``. (4) It evaluates the refined policy on the same grid, prints both
 and writes tables, ``cells.csv`` and heatmaps under ``<output>/evaluation``, and (5) prints the
 measured speed (for ``chunk_ppo`` with the wall time projected for the CPU run's length).
 """
+
+import json
 
 import pandas as pd
 import torch
@@ -34,6 +36,8 @@ from hvla.evaluation import (
     ResidualAgent,
     comparison_table,
     evaluate_grid,
+    keep_or_discard,
+    paired_differences,
     paper_conditions,
     to_markdown,
     write_report,
@@ -119,8 +123,15 @@ def main(config: RLRefineConfig) -> None:
         print(f"tables, cells.csv and heatmaps: {config.output / 'evaluation'}")
         print(to_markdown(comparison_table(records, ["bc", "rl"], PAPER_WEAKNESS_LEVELS, config.eval.joints)))
         degraded = records[records["condition"] != "healthy"].groupby("model")["success"]
-        rates, counts = degraded.mean() * 100, degraded.size()
-        print(f"degraded grid: bc {rates['bc']:.1f}% -> rl {rates['rl']:.1f}% ({counts['rl']} episodes each)")
+        if config.eval.joints:
+            rates, counts = degraded.mean() * 100, degraded.size()
+            print(f"degraded grid: bc {rates['bc']:.1f}% -> rl {rates['rl']:.1f}% ({counts['rl']} episodes each)")
+        decision = keep_or_discard(paired_differences(records, "rl", "bc"))
+        kept = refined if decision.keep else bc
+        (config.output / "decision.json").write_text(
+            json.dumps({"kept": kept.name, "reason": decision.reason, "policy": kept.identity()}, indent=2, default=str)
+        )
+        print(f"{'keep' if decision.keep else 'discard'} the refined policy: {decision.reason} ({config.output / 'decision.json'})")
     if config.algorithm == "chunk_ppo":
         print_projection(result.history, config.refine, config.projection_target())
     else:

@@ -24,6 +24,7 @@ from hvla.evaluation import (
     episode_seed,
     evaluate,
     grid_episodes,
+    keep_or_discard,
     make_executor,
     mcnemar_exact_p,
     onset_conditions,
@@ -404,3 +405,24 @@ def test_failure_onset_strikes_at_its_step():
     runner.close()
     health = rollout["next", "observation", "health"][:, 1]
     assert torch.allclose(health[:12], torch.ones(12)) and torch.allclose(health[12:], torch.full((18,), 0.3))
+
+
+def _paired(refined: dict[str, list[bool]], start: dict[str, list[bool]]) -> pd.DataFrame:
+    rows = [
+        (model, 0, condition, episode, won)
+        for model, outcomes in (("rl", refined), ("bc", start))
+        for condition, wins in outcomes.items()
+        for episode, won in enumerate(wins)
+    ]
+    return paired_differences(pd.DataFrame(rows, columns=["model", "task", "condition", "episode", "success"]), "rl", "bc")
+
+
+def test_keep_or_discard_keeps_only_a_significant_gain_that_spares_the_healthy_arm():
+    better = {"J5-w0.7": [True] * 8, "healthy": [True, True]}
+    start = {"J5-w0.7": [False] * 8, "healthy": [True, True]}
+    assert keep_or_discard(_paired(better, start)).keep
+    noisy = keep_or_discard(_paired({"J5-w0.7": [True] * 3 + [False] * 5}, {"J5-w0.7": [False] * 8}))
+    assert not noisy.keep and "not better at p < 0.05" in noisy.reason
+    hurts_healthy = keep_or_discard(_paired({**better, "healthy": [True, False]}, start))
+    assert not hurts_healthy.keep and "healthy 2 -> 1 of 2" in hurts_healthy.reason
+    assert not keep_or_discard(_paired({"healthy": [True]}, {"healthy": [True]})).keep

@@ -35,8 +35,9 @@ class RLRefineConfig:
 
     # The health-conditioned BC checkpoint (made by `python recipes/bc_finetune.py`).
     checkpoint: Path = BC_CHECKPOINT
-    # residual_ppo (a per-step residual on the frozen policy, --residual.*) or chunk_ppo (the chunk-level baseline, --refine.*).
-    algorithm: str = "residual_ppo"
+    # chunk_ppo (chunk-level PPO / GRPO on the policy, --refine.*) or residual_ppo (a per-step residual on the frozen
+    # policy, --residual.*); the default is the one measured not to lose to its BC start (docs/rl.md).
+    algorithm: str = "chunk_ppo"
     residual: ResidualPPOConfig = field(default_factory=ResidualPPOConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     # Policy parameter groups that train (the RL heads always do).

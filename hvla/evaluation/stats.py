@@ -112,3 +112,31 @@ def differences_beyond_noise(paired: pd.DataFrame, alpha: float = 0.05) -> str:
         f"worse at p < {alpha}: {', '.join(map(describe, worse.itertuples())) or 'none'}",
         *(f"pooled: {describe(row)}" for row in pooled.itertuples()),
     ])
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Whether a refined policy replaces the one it started from, and why."""
+
+    keep: bool
+    reason: str
+
+
+def keep_or_discard(paired: pd.DataFrame, healthy: str = "healthy", alpha: float = 0.05) -> Decision:
+    """The keep-or-discard rule over :func:`paired_differences` (refined as the model, its start as the
+    baseline): keep only if the pooled degraded grid is better at p < ``alpha`` and the healthy arm
+    (when evaluated) wins no fewer episodes."""
+    rows = paired.set_index("condition")
+    if DEGRADED_POOL not in rows.index:
+        return Decision(False, "no degraded episodes were evaluated")
+    pooled = rows.loc[DEGRADED_POOL]
+
+    def counts(row: pd.Series) -> str:
+        return f"{int(row.baseline_successes)} -> {int(row.model_successes)} of {int(row.pairs)}"
+
+    grid = f"degraded {counts(pooled)} (p={pooled.p_value:.2g})"
+    if not (pooled.model_successes > pooled.baseline_successes and pooled.p_value < alpha):
+        return Decision(False, f"{grid}: not better at p < {alpha}")
+    if healthy in rows.index and rows.loc[healthy].model_successes < rows.loc[healthy].baseline_successes:
+        return Decision(False, f"{grid}, but healthy {counts(rows.loc[healthy])}")
+    return Decision(True, f"{grid}, healthy not lower")
