@@ -19,12 +19,20 @@ HEALTH_KEY: NestedKey = ("observation", "health")
 #: estimators and per-step controllers; the policy's own state stays ``STATE_KEY``.
 JOINT_POS_KEY: NestedKey = ("observation", "joint_pos")
 JOINT_VEL_KEY: NestedKey = ("observation", "joint_vel")
+#: A health estimate [7] in [0, 1] (``hvla.modules.HealthEstimator``), read by a policy built with
+#: ``health_key=HEALTH_ESTIMATE_KEY`` in place of the true ``HEALTH_KEY``.
+HEALTH_ESTIMATE_KEY: NestedKey = ("observation", "health_estimate")
+#: One step of the arm's motion [1, PROPRIO_FRAME_DIM] and the window of the last steps [K, PROPRIO_FRAME_DIM]
+#: (``hvla.envs.proprio_window``): joint_pos, joint_vel, state and the action that led to them.
+PROPRIO_FRAME_KEY: NestedKey = ("observation", "proprio_frame")
+PROPRIO_WINDOW_KEY: NestedKey = ("observation", "proprio_window")
 #: Camera names, in the order models and datasets use them.
 CAMERAS: tuple[str, ...] = ("agentview", "wrist")
 #: eef position (3), eef axis-angle (3), gripper finger qpos (2), as LIBERO.
 STATE_DIM = 8
 #: eef delta position (3), eef delta axis-angle (3), gripper (-1 open, +1 close).
 ACTION_DIM = 7
+PROPRIO_FRAME_DIM = 7 + 7 + STATE_DIM + ACTION_DIM
 #: Actions predicted per policy query (executed open-loop).
 CHUNK_SIZE = 8
 
@@ -41,11 +49,15 @@ __all__ = [
     "ACTION_KEY",
     "CAMERAS",
     "CHUNK_SIZE",
+    "HEALTH_ESTIMATE_KEY",
     "HEALTH_KEY",
     "IMAGE_KEY",
     "INSTRUCTION_KEY",
     "JOINT_POS_KEY",
     "JOINT_VEL_KEY",
+    "PROPRIO_FRAME_DIM",
+    "PROPRIO_FRAME_KEY",
+    "PROPRIO_WINDOW_KEY",
     "STATE_DIM",
     "STATE_KEY",
     "image_key",

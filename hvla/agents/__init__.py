@@ -9,6 +9,7 @@ from hvla.agents.episodes import (
     ExpertLabelledEpisodes,
     PolicyEpisodes,
     PolicyFirstEpisodes,
+    ProprioEpisodes,
     play,
     play_job,
 )
@@ -20,6 +21,7 @@ __all__ = [
     "EpisodeStart",
     "ExpertConfig",
     "ExpertEpisodes",
+    "ProprioEpisodes",
     "ExpertLabelledEpisodes",
     "ExpertPolicy",
     "PolicyEpisodes",

@@ -16,13 +16,13 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
 from hvla.devices import OnDevice
-from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise, FailureOnset
-from hvla.keys import ACTION_KEY, CAMERAS
+from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise, FailureOnset, proprio_window
+from hvla.keys import ACTION_KEY, CAMERAS, CHUNK_SIZE
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
 
 
@@ -136,6 +136,35 @@ class PolicyFirstEpisodes:
             if SOURCE_KEY not in rollout.keys():
                 rollout.set(SOURCE_KEY, torch.full(rollout.batch_size, int(Source.SCRIPTED)))
             return rollout
+
+        return run
+
+
+@dataclass(frozen=True)
+class ProprioEpisodes:
+    """Episodes whose every frame carries the proprioception window (``hvla.envs.proprio_window``) a health
+    estimator reads: played by the expert, or by a checkpoint told the true health when ``checkpoint`` is
+    given, with a start's ``execution_noise`` on the executed actions (the window holds those), no cameras
+    for the expert. The data of ``recipes/train_estimator.py``."""
+
+    window: int
+    checkpoint: Path | None = None
+    backend: EnvBackend = EnvBackend()
+
+    def __call__(self):
+        torch.set_num_threads(1)
+        cameras, image_size = (), 128
+        if self.checkpoint is not None:
+            model = _load_on_device(self.checkpoint, "cpu", "fp32")
+            cameras, image_size = CAMERAS, model.module.config.backbone.image_size
+        base = self.backend.make_env(cameras=cameras, image_size=image_size, render_every=1 if not cameras else CHUNK_SIZE)
+        noise = ExecutionNoise()
+        env = TransformedEnv(base, Compose(proprio_window(self.window), noise, InitTracker()))
+        policy = ExpertPolicy(env) if self.checkpoint is None else ChunkedPolicy(model)
+
+        def run(start: EpisodeStart) -> TensorDictBase:
+            noise.start_episode(getattr(start, "execution_noise", 0.0), getattr(start, "seed", 0))
+            return play(env, policy, start)
 
         return run
 

@@ -13,6 +13,7 @@ from hvla.evaluation import (
     BETWEEN_LEVELS,
     EXECUTORS,
     SUITES,
+    TRUE_HEALTH,
     Agent,
     Condition,
     ExpertAgent,
@@ -21,6 +22,7 @@ from hvla.evaluation import (
     onset_conditions,
     paper_conditions,
     parse_checkpoint,
+    with_health_sources,
 )
 from hvla.evaluation.grid import cell_init_states
 from hvla.health import NUM_JOINTS
@@ -38,6 +40,9 @@ class EvaluateConfig:
     device: str = "auto"
     # fp32, or bf16 autocast of the checkpoints' forward pass.
     precision: str = "fp32"
+    # What health-conditioned checkpoints read: truth (the true health) and/or NAME=ESTIMATOR_DIR (a HealthEstimator's
+    # estimate; evaluated as <checkpoint>-NAME), e.g. "[truth, estimated=outputs/estimator/model]".
+    health: list[str] = field(default_factory=lambda: [TRUE_HEALTH])
     # The scripted expert: aware (of health) and/or blind.
     expert: list[str] = field(default_factory=list)
     # The model the tables compare to (default: the first given).
@@ -85,6 +90,7 @@ class EvaluateConfig:
             self.first_init_state = EVAL_INIT_STATES.start
         check_device_flags(self.device, self.precision)
         require(not set(self.expert) - {"aware", "blind"}, f"--expert takes aware and/or blind, got {self.expert}")
+        require(bool(self.health), f"--health names no health source: give {TRUE_HEALTH} and/or NAME=ESTIMATOR_DIR")
         require(not set(self.suites) - set(SUITES), f"--suites must be among {list(SUITES)}, got {self.suites}")
         require(self.executor in EXECUTORS, f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
         bad_tasks = [t for t in self.tasks if t not in range(NUM_TASKS)]
@@ -115,7 +121,11 @@ class EvaluateConfig:
 
     def agents(self) -> list[Agent]:
         """The checkpoints (checked to load) and experts, in the order given."""
-        checkpoints = [parse_checkpoint(c, self.execute_steps, self.device, self.precision) for c in self.checkpoint]
+        checkpoints = [
+            agent
+            for c in self.checkpoint
+            for agent in with_health_sources(parse_checkpoint(c, self.execute_steps, self.device, self.precision), self.health)
+        ]
         return checkpoints + [ExpertAgent(kind == "aware") for kind in self.expert]
 
     def conditions(self) -> list[Condition]:

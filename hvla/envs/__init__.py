@@ -19,6 +19,7 @@ from hvla.envs.health_transforms import (
     HealthSampler,
     RandomHealth,
 )
+from hvla.envs.proprio_window import ProprioFrame, proprio_window
 from hvla.envs.sim import ArmSim, SimConfig, Simulation
 from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS, TASKS
 
@@ -43,8 +44,10 @@ __all__ = [
     "FixedHealth",
     "HealthDistribution",
     "HealthSampler",
+    "ProprioFrame",
     "RandomHealth",
     "SimConfig",
     "Simulation",
     "make_simulation",
+    "proprio_window",
 ]

@@ -13,7 +13,7 @@ Pieces, in the order a run uses them (``recipes/evaluate.py`` puts them together
 - :mod:`~hvla.evaluation.stats`, :mod:`~hvla.evaluation.tables`, :mod:`~hvla.evaluation.plots`.
 """
 
-from hvla.evaluation.agents import Agent, CheckpointAgent, ExpertAgent, parse_checkpoint
+from hvla.evaluation.agents import TRUE_HEALTH, Agent, CheckpointAgent, ExpertAgent, parse_checkpoint, with_health_sources
 from hvla.evaluation.executors import EXECUTORS, Executor, make_executor, run_jobs
 from hvla.evaluation.grid import (
     BETWEEN_LEVELS,
@@ -50,6 +50,7 @@ from hvla.evaluation.tables import (
 )
 
 __all__ = [
+    "TRUE_HEALTH",
     "EXECUTORS",
     "BETWEEN_LEVELS",
     "RECORDS_FILE",
@@ -87,6 +88,7 @@ __all__ = [
     "onset_conditions",
     "paper_conditions",
     "parse_checkpoint",
+    "with_health_sources",
     "per_joint_table",
     "per_task_table",
     "read_records",

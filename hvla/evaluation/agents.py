@@ -9,19 +9,27 @@ that success, but its rollout keeps one observation per chunk: per-step executio
 frame for the videos and the exact step count.)
 """
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import torch
-from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.envs import EnvBase, Transform
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.devices import OnDevice, check_precision, resolve_device
-from hvla.keys import CAMERAS
-from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthVLAConfig, weights_digest
+from hvla.keys import CAMERAS, HEALTH_ESTIMATE_KEY
+from hvla.modules import (
+    ChunkedPolicy,
+    HealthConditionedVLA,
+    HealthEstimator,
+    HealthEstimatorConfig,
+    HealthVLAConfig,
+    weights_digest,
+)
 from hvla.modules.policy import CONFIG_FILE
 
 
@@ -41,6 +49,9 @@ class Agent(Protocol):
     def identity(self) -> dict[str, Any]:
         """Everything about the agent that changes outcomes (JSON values): with the run's settings,
         it makes the agent id that keys its records."""
+
+    def env_transforms(self) -> list[Transform]:
+        """Transforms its policy needs in the env besides InitTracker (fresh ones each call: they keep state)."""
 
     def build(self, env: EnvBase) -> TensorDictModuleBase:
         """The per-step policy acting in ``env`` (an env with InitTracker), built in the worker."""
@@ -66,6 +77,9 @@ class ExpertAgent:
     def identity(self) -> dict[str, Any]:
         return {"agent": "expert", "config": asdict(ExpertConfig(health_aware=self.health_aware))}
 
+    def env_transforms(self) -> list[Transform]:
+        return []
+
     def build(self, env: EnvBase) -> TensorDictModuleBase:
         return ExpertPolicy(env, ExpertConfig(health_aware=self.health_aware))
 
@@ -78,6 +92,9 @@ class CheckpointAgent:
     ``weights`` is the digest of the weights found then; a worker loads exactly those, and fails
     if the directory was re-saved meanwhile. The policy runs on ``device`` (resolved here, e.g.
     ``auto``) at ``precision`` through :class:`~hvla.devices.OnDevice`; the env stays on the CPU.
+    With ``health_estimator`` (a ``HealthEstimator.save_pretrained`` directory) a health-conditioned
+    checkpoint acts on the estimator's ``("observation", "health_estimate")`` instead of the true
+    health; the estimator (on the CPU, every step) and its weights are part of the agent's identity.
     """
 
     checkpoint: Path
@@ -85,21 +102,18 @@ class CheckpointAgent:
     execute_steps: int | None = None
     device: str = "cpu"
     precision: str = "fp32"
+    health_estimator: Path | None = None
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
     render_every: int = field(init=False, compare=False)
     weights: str = field(init=False)
     config: HealthVLAConfig = field(init=False, repr=False)
+    estimator_weights: str | None = field(init=False, default=None)
+    estimator_config: HealthEstimatorConfig | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         checkpoint = Path(self.checkpoint).resolve()
-        manifest = checkpoint / CONFIG_FILE
-        if not manifest.is_file():
-            raise FileNotFoundError(f"checkpoint {self.checkpoint}: no {CONFIG_FILE} (not a save_pretrained directory)")
-        try:
-            config = HealthVLAConfig.from_dict(json.loads(manifest.read_text())["config"])
-        except (json.JSONDecodeError, KeyError, TypeError) as err:
-            raise ValueError(f"checkpoint {self.checkpoint}: unreadable {CONFIG_FILE}: {err!r}") from err
+        config = _read_config(checkpoint, HealthVLAConfig, f"checkpoint {self.checkpoint}")
         object.__setattr__(self, "checkpoint", checkpoint)
         object.__setattr__(self, "name", self.name or checkpoint.name)
         object.__setattr__(self, "weights", weights_digest(checkpoint))
@@ -111,10 +125,22 @@ class CheckpointAgent:
         device = resolve_device(self.device, "device")
         check_precision(self.precision, device, "precision")
         object.__setattr__(self, "device", str(device))
+        if self.health_estimator is not None:
+            self._read_estimator()
+
+    def _read_estimator(self) -> None:
+        if not self.config.use_health:
+            raise ValueError(f"checkpoint {self.checkpoint} is health-blind: it has no use for a health estimator")
+        estimator = Path(self.health_estimator).resolve()
+        config = _read_config(estimator, HealthEstimatorConfig, f"health estimator {self.health_estimator}")
+        object.__setattr__(self, "health_estimator", estimator)
+        object.__setattr__(self, "estimator_weights", weights_digest(estimator))
+        object.__setattr__(self, "estimator_config", config)
 
     def describe(self) -> str:
         replanning = f", re-planning every {self.execute_steps} steps" if self.execute_steps else ""
-        return f"checkpoint {self.checkpoint} (weights {self.weights}) on {self.device} at {self.precision}{replanning}"
+        estimating = f", health estimated by {self.health_estimator} (weights {self.estimator_weights})" if self.health_estimator else ""
+        return f"checkpoint {self.checkpoint} (weights {self.weights}) on {self.device} at {self.precision}{replanning}{estimating}"
 
     def identity(self) -> dict[str, Any]:
         """The weights, config and re-planning; the device type and precision too where they are not the CPU at
@@ -123,11 +149,35 @@ class CheckpointAgent:
         device_type = torch.device(self.device).type
         if (device_type, self.precision) != ("cpu", "fp32"):
             identity.update(device=device_type, precision=self.precision)
+        if self.health_estimator is not None:
+            identity["health_estimator"] = {"weights": self.estimator_weights, "config": self.estimator_config.to_dict()}
         return identity
 
+    def env_transforms(self) -> list[Transform]:
+        return [] if self.estimator_config is None else [HealthEstimator(self.estimator_config).env_transforms()]
+
     def build(self, env: EnvBase) -> TensorDictModuleBase:
-        policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights)
-        return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps)
+        if self.health_estimator is None:
+            policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights)
+            return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps)
+        policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights, health_key=HEALTH_ESTIMATE_KEY)
+        estimator = HealthEstimator.from_pretrained(self.health_estimator, weights_digest=self.estimator_weights)
+        return TensorDictSequential(
+            estimator, ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps)
+        )
+
+
+def _read_config[Config](directory: Path, config_class: type[Config], what: str) -> Config:
+    """The config a ``save_pretrained`` directory's ``config.json`` holds, read at once (the weights load in workers)."""
+    manifest = directory / CONFIG_FILE
+    if not manifest.is_file():
+        raise FileNotFoundError(f"{what}: no {CONFIG_FILE} (not a save_pretrained directory)")
+    try:
+        return config_class.from_dict(json.loads(manifest.read_text())["config"])
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{what}: unreadable {CONFIG_FILE}: {err!r}") from err
+    except ValueError as err:
+        raise ValueError(f"{what}: {err}") from err
 
 
 def parse_checkpoint(
@@ -136,3 +186,24 @@ def parse_checkpoint(
     """``NAME=PATH`` or ``PATH`` (named after its directory), as given to ``--checkpoint``."""
     name, sep, path = argument.partition("=")
     return CheckpointAgent(Path(path) if sep else Path(argument), name if sep else "", execute_steps, device, precision)
+
+
+#: The ``--health`` source that gives a policy the true health.
+TRUE_HEALTH = "truth"
+
+
+def with_health_sources(agent: CheckpointAgent, sources: list[str]) -> list[CheckpointAgent]:
+    """A health-conditioned checkpoint once per ``--health`` source: ``truth`` (as it is, its own name) or
+    ``NAME=ESTIMATOR`` (acting on that estimator's estimate, named ``<agent>-<NAME>``); a health-blind one as it is."""
+    if not agent.config.use_health:
+        return [agent]
+    agents = []
+    for source in sources:
+        if source == TRUE_HEALTH:
+            agents.append(agent)
+            continue
+        name, sep, path = source.partition("=")
+        if not (sep and name and path):
+            raise ValueError(f"--health {source!r}: expected {TRUE_HEALTH} or NAME=ESTIMATOR_DIR")
+        agents.append(dataclasses.replace(agent, name=f"{agent.name}-{name}", health_estimator=Path(path)))
+    return agents

@@ -73,9 +73,9 @@ class EpisodeRunner:
         condition = episode.condition
         view_key = (base_key, None if condition.onset_step is None else (condition.health, condition.onset_step))
         if view_key not in self._views:
-            transforms = [InitTracker()]
+            transforms = [*self.agent.env_transforms(), InitTracker()]
             if condition.onset_step is not None:
-                transforms.insert(0, FailureOnset(after=condition.health, onset_step=condition.onset_step))
+                transforms.insert(-1, FailureOnset(after=condition.health, onset_step=condition.onset_step))
             self._views[view_key] = TransformedEnv(base, Compose(*transforms))
         env = self._views[view_key]
         if policy is None:

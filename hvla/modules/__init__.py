@@ -7,9 +7,11 @@ from hvla.modules.chunking import ChunkedPolicy
 from hvla.modules.configs import (
     ActionHeadConfig,
     CompactBackboneConfig,
+    HealthEstimatorConfig,
     HealthVLAConfig,
     Qwen2BackboneConfig,
 )
+from hvla.modules.health_estimator import HealthEstimator
 from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer
 from hvla.modules.policy import (
     ACTION_QUERY_FEATURES_KEY,
@@ -21,6 +23,7 @@ from hvla.modules.policy import (
     HealthConditionedVLA,
     read_checkpoint,
     weights_digest,
+    write_pretrained,
 )
 from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector, VisionProjector, validate_health_batch
 
@@ -36,6 +39,8 @@ __all__ = [
     "CompactVLBackbone",
     "HashingTokenizer",
     "HealthConditionedVLA",
+    "HealthEstimator",
+    "HealthEstimatorConfig",
     "HealthProjector",
     "HealthResidual",
     "HealthVLAConfig",
@@ -54,4 +59,5 @@ __all__ = [
     "read_checkpoint",
     "validate_health_batch",
     "weights_digest",
+    "write_pretrained",
 ]

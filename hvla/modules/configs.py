@@ -209,3 +209,32 @@ class HealthVLAConfig:
         if "head" in data:
             built["head"] = _from_dict(ActionHeadConfig, data.pop("head"), "config.head")
         return _from_dict(cls, data, "config", **built)
+
+
+@dataclass
+class HealthEstimatorConfig:
+    """The health estimator (``hvla.modules.HealthEstimator``): an MLP over the last ``window`` proprioception
+    frames and their step-to-step differences, each channel normalised by its training q01/q99."""
+
+    #: Saved in ``config.json`` to tell an estimator checkpoint from a policy's.
+    TYPE: ClassVar[str] = "health_estimator"
+    #: Steps of motion the estimate reads (20 Hz: 16 steps are 0.8 s).
+    window: int = 16
+    hidden_dims: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self) -> None:
+        self.hidden_dims = tuple(self.hidden_dims)
+        if self.window < 2:
+            raise ValueError(f"HealthEstimatorConfig: window must be >= 2 steps (motion needs two), got {self.window}")
+        if not self.hidden_dims or min(self.hidden_dims) < 1:
+            raise ValueError(f"HealthEstimatorConfig: hidden_dims must be positive widths, got {self.hidden_dims}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": self.TYPE, "window": self.window, "hidden_dims": list(self.hidden_dims)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "HealthEstimatorConfig":
+        if not isinstance(data, dict) or data.get("type") != cls.TYPE:
+            found = data.get("type", "a policy's") if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"config: not a health estimator's (type {cls.TYPE!r}), got {found}")
+        return _from_dict(cls, {k: v for k, v in data.items() if k != "type"}, "config")

@@ -9,7 +9,7 @@ Stages and keys (each stage is a TensorDictModule; take any of them into your ow
                        "language_instruction"                 -> TASK_FEATURES_KEY,
                                                                  ACTION_QUERY_FEATURES_KEY
     proprio_projector  NORMALIZED_STATE_KEY                   -> PROPRIO_TOKEN_KEY
-    health_projector   PROPRIO_TOKEN_KEY, ("observation", "health") [.., 7]
+    health_projector   PROPRIO_TOKEN_KEY, ("observation", "health") [.., 7] (or the ``health_key`` given)
                        (absent when config.use_health=False)  -> PROPRIO_TOKEN_KEY
     action_head        TASK_FEATURES_KEY, ACTION_QUERY_FEATURES_KEY, PROPRIO_TOKEN_KEY
                                                               -> NORMALIZED_CHUNK_KEY [.., 8, 7]
@@ -75,7 +75,9 @@ _LOAD_ATTEMPTS = 5
 class HealthConditionedVLA(TensorDictSequential):
     """Health-conditioned VLA policy (or, with ``config.use_health=False``, its health-blind twin)."""
 
-    def __init__(self, config: HealthVLAConfig | None = None) -> None:
+    def __init__(self, config: HealthVLAConfig | None = None, health_key: NestedKey = HEALTH_KEY) -> None:
+        """``health_key`` is where the health stages read the health vector: the truth (default) or, e.g.,
+        ``HEALTH_ESTIMATE_KEY`` written by a :class:`~hvla.modules.HealthEstimator` before the policy."""
         config = config if config is not None else HealthVLAConfig()
         backbone = build_backbone(config.backbone)
         head = config.head
@@ -104,7 +106,7 @@ class HealthConditionedVLA(TensorDictSequential):
         if config.use_health:
             stages["health_projector"] = TensorDictModule(
                 HealthProjector(config.health_hidden_dim, head.width, config.healthy_anchored),
-                in_keys=[PROPRIO_TOKEN_KEY, HEALTH_KEY],
+                in_keys=[PROPRIO_TOKEN_KEY, health_key],
                 out_keys=[PROPRIO_TOKEN_KEY],
             )
         stages["action_head"] = TensorDictModule(
@@ -115,7 +117,7 @@ class HealthConditionedVLA(TensorDictSequential):
         if config.health_residual:
             stages["health_residual"] = TensorDictModule(
                 HealthResidual(head.chunk_size, head.action_dim, head.width, config.health_hidden_dim),
-                in_keys=[NORMALIZED_CHUNK_KEY, PROPRIO_TOKEN_KEY, HEALTH_KEY],
+                in_keys=[NORMALIZED_CHUNK_KEY, PROPRIO_TOKEN_KEY, health_key],
                 out_keys=[NORMALIZED_CHUNK_KEY],
             )
         stages["unnormalize_action"] = TensorDictModule(
@@ -186,37 +188,17 @@ class HealthConditionedVLA(TensorDictSequential):
 
     # -- checkpoints ------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> None:
-        """Write the weights (normalisation statistics included) and ``config.json`` to ``directory``.
-
-        Atomic, and safe beside concurrent readers: the weights go to a temp sibling, are flushed
-        to disk and renamed to ``model-<digest>.safetensors`` (the first 12 hex digits of their
-        SHA-256), then ``config.json``, which names that file and records its SHA-256, replaces
-        the old one the same way.
-        A reader sees the old checkpoint or the new one whole; an interrupted save leaves the
-        previous one loadable. Weight files no longer named are removed last. Files get the
-        usual mode (0666 less the umask). The same weights always give the same files.
-        """
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        tensors = {name: value.detach().cpu().contiguous() for name, value in self.state_dict().items()}
-        data = save(tensors)
-        digest = hashlib.sha256(data).hexdigest()
-        weights_file = f"model-{digest[:DIGEST_LENGTH]}.safetensors"
-        write_atomically(directory / weights_file, data)
-        manifest = {
-            "format_version": FORMAT_VERSION,
-            "weights_file": weights_file,
-            "weights_sha256": digest,
-            "config": self.config.to_dict(),
-        }
-        write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
-        for stale in directory.glob("model-*.safetensors"):
-            if stale.name != weights_file:
-                stale.unlink(missing_ok=True)
+        """Write the weights (normalisation statistics included) and ``config.json`` to ``directory``
+        (atomically, named by their digest: see :func:`write_pretrained`)."""
+        write_pretrained(directory, self.state_dict(), self.config.to_dict())
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | os.PathLike, weights_digest: str | None = None, device: str | torch.device = "cpu"
+        cls,
+        directory: str | os.PathLike,
+        weights_digest: str | None = None,
+        device: str | torch.device = "cpu",
+        health_key: NestedKey = HEALTH_KEY,
     ) -> "HealthConditionedVLA":
         """Load a ``save_pretrained`` checkpoint, in eval mode, on ``device`` (checkpoints hold CPU tensors,
         whatever device saved them).
@@ -224,15 +206,10 @@ class HealthConditionedVLA(TensorDictSequential):
         The weights' SHA-256 is checked against the one ``config.json`` records (a corrupt file
         raises ValueError naming it); ``weights_digest`` (see :func:`weights_digest`) also demands
         those exact weights. A save running meanwhile is waited for. Mismatches raise ValueError
-        naming them.
+        naming them. ``health_key``: see ``__init__``.
         """
-        manifest, tensors, digest = read_checkpoint(directory)
-        if weights_digest is not None and digest != weights_digest:
-            raise ValueError(
-                f"{directory} now holds other weights ({manifest['weights_file']}) than {weights_digest}: "
-                "it was re-saved since it was chosen"
-            )
-        model = cls(HealthVLAConfig.from_dict(manifest["config"]))
+        manifest, tensors, _ = read_checkpoint(directory, weights_digest)
+        model = cls(HealthVLAConfig.from_dict(manifest["config"]), health_key)
         model.load_checked_state_dict(tensors, source=str(Path(directory) / manifest["weights_file"]))
         return model.to(device).eval()
 
@@ -296,9 +273,36 @@ def weights_digest(directory: str | os.PathLike) -> str:
     return file_digest(_weights_path(manifest, directory))[:DIGEST_LENGTH]
 
 
-def read_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
+def write_pretrained(directory: str | os.PathLike, state_dict: Mapping[str, torch.Tensor], config: dict[str, Any]) -> None:
+    """Write a module's weights and ``config.json`` (its ``config`` as JSON) to ``directory``: the format
+    of every ``save_pretrained`` here (the policy's, the health estimator's).
+
+    Atomic, and safe beside concurrent readers: the weights go to a temp sibling, are flushed
+    to disk and renamed to ``model-<digest>.safetensors`` (the first 12 hex digits of their
+    SHA-256), then ``config.json``, which names that file and records its SHA-256, replaces
+    the old one the same way.
+    A reader sees the old checkpoint or the new one whole; an interrupted save leaves the
+    previous one loadable. Weight files no longer named are removed last. Files get the
+    usual mode (0666 less the umask). The same weights always give the same files.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    data = save({name: value.detach().cpu().contiguous() for name, value in state_dict.items()})
+    digest = hashlib.sha256(data).hexdigest()
+    weights_file = f"model-{digest[:DIGEST_LENGTH]}.safetensors"
+    write_atomically(directory / weights_file, data)
+    manifest = {"format_version": FORMAT_VERSION, "weights_file": weights_file, "weights_sha256": digest, "config": config}
+    write_atomically(directory / CONFIG_FILE, json.dumps(manifest, indent=2).encode())
+    for stale in directory.glob("model-*.safetensors"):
+        if stale.name != weights_file:
+            stale.unlink(missing_ok=True)
+
+
+def read_checkpoint(
+    directory: str | os.PathLike, weights_digest: str | None = None
+) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
     """The manifest (``config.json``), the verified weights and their digest (as :func:`weights_digest`)
-    of a ``save_pretrained`` directory.
+    of a ``save_pretrained`` directory; ``weights_digest`` demands those exact weights (ValueError otherwise).
 
     The weights are read once, hashed and parsed from the same bytes, so what loads is what was
     checked (checkpoints saved before ``config.json`` recorded the SHA-256 load unchecked). When
@@ -320,6 +324,11 @@ def read_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, Any], dict[
             raise ValueError(
                 f"{weights_path} is corrupt: its SHA-256 is {digest}, {CONFIG_FILE} records "
                 f"{manifest['weights_sha256']}; save or copy the checkpoint again"
+            )
+        if weights_digest is not None and digest[:DIGEST_LENGTH] != weights_digest:
+            raise ValueError(
+                f"{directory} now holds other weights ({manifest['weights_file']}) than {weights_digest}: "
+                "it was re-saved since it was chosen"
             )
         return manifest, load(data), digest[:DIGEST_LENGTH]
     raise RuntimeError(f"{directory} was re-saved {_LOAD_ATTEMPTS} times while loading it; load it once the saves stop")

@@ -1,0 +1,124 @@
+"""``HealthEstimator``: the health vector inferred from the arm's own recent motion.
+
+A weak motor shows in how its joint answers the commands (it sags under gravity, lags, stops
+short of a shrunken range); a joint the task leaves at rest shows nothing. The estimator reads
+the window of the last K steps that :func:`hvla.envs.proprio_window.proprio_window` keeps in the
+env (joint angles and velocities, end-effector state, the executed actions) and writes
+``("observation", "health_estimate")`` [7] in [0, 1]. Put it before a policy built with
+``health_key=HEALTH_ESTIMATE_KEY`` to act on the estimate instead of the truth::
+
+    estimator = HealthEstimator.from_pretrained("outputs/estimator/model")
+    env = TransformedEnv(DegradedArmEnv(), Compose(estimator.env_transforms(), InitTracker()))
+    policy = HealthConditionedVLA.from_pretrained("checkpoints/health_residual_dagger", health_key=HEALTH_ESTIMATE_KEY)
+    actor = TensorDictSequential(estimator, ChunkedPolicy(policy))
+"""
+
+import os
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs import Compose
+from torchrl.modules import MLP
+
+from hvla.envs.proprio_window import proprio_window
+from hvla.health import NUM_JOINTS
+from hvla.keys import HEALTH_ESTIMATE_KEY, PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
+from hvla.modules.configs import HealthEstimatorConfig
+from hvla.modules.normalization import BoundsQ99Normalizer
+from hvla.modules.policy import read_checkpoint, write_pretrained
+
+#: Channels per step the network reads: the frame and its difference from the step before.
+FEATURE_DIM = 2 * PROPRIO_FRAME_DIM
+_STATISTICS_ROWS = 2**24 // FEATURE_DIM // 2
+
+
+def window_features(window: torch.Tensor) -> torch.Tensor:
+    """[..., K, 29] windows -> [..., K, 58]: each frame and its change since the previous one (0 for the first)."""
+    return torch.cat([window, window.diff(dim=-2, prepend=window[..., :1, :])], dim=-1)
+
+
+class HealthEstimatorNet(nn.Module):
+    """[..., K, 29] proprioception windows -> [..., 7] health in [0, 1]."""
+
+    def __init__(self, config: HealthEstimatorConfig) -> None:
+        super().__init__()
+        self.window = config.window
+        self.normalizer = BoundsQ99Normalizer(FEATURE_DIM)
+        self.mlp = MLP(
+            in_features=config.window * FEATURE_DIM,
+            out_features=NUM_JOINTS,
+            num_cells=list(config.hidden_dims),
+            activation_class=nn.ELU,
+        )
+
+    def check_window(self, window: torch.Tensor) -> None:
+        """ValueError unless ``window`` is a finite [..., K, 29] window of this estimator's K."""
+        expected = (self.window, PROPRIO_FRAME_DIM)
+        if window.dim() < 2 or tuple(window.shape[-2:]) != expected:
+            raise ValueError(
+                f"health estimator: the window must be [..., {self.window}, {PROPRIO_FRAME_DIM}] (the last {self.window} steps of "
+                f"joint_pos 7, joint_vel 7, state 8, action 7), got shape {tuple(window.shape)}: build the env with "
+                f"proprio_window({self.window}) (HealthEstimator.env_transforms())"
+            )
+        finite = torch.isfinite(window)
+        if not finite.all():
+            steps = sorted({int(i) for i in torch.nonzero(~finite)[:, -2]})
+            raise ValueError(f"health estimator: the window holds NaN or inf values (at steps {steps} of {self.window})")
+
+    def set_normalization(self, windows: torch.Tensor) -> None:
+        """Per-channel q01/q99 of the features of training ``windows`` [N, K, 29] (of at most
+        ``_STATISTICS_ROWS`` evenly spaced ones: ``torch.quantile`` takes 2**24 values at most)."""
+        self.check_window(windows)
+        features = window_features(windows).reshape(-1, FEATURE_DIM)
+        features = features[:: max(1, len(features) // _STATISTICS_ROWS)]
+        q01, q99 = torch.quantile(features, torch.tensor([0.01, 0.99]), dim=0)
+        self.normalizer.set_statistics(q01, q99, "health estimator features")
+
+    def logits(self, window: torch.Tensor) -> torch.Tensor:
+        """The pre-sigmoid estimate [..., 7] (what a training loss reads)."""
+        self.check_window(window)
+        features = self.normalizer.normalize(window_features(window), clip=False)
+        return self.mlp(features.flatten(-2))
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.logits(window))
+
+
+class HealthEstimator(TensorDictModule):
+    """``PROPRIO_WINDOW_KEY`` [..., K, 29] -> ``HEALTH_ESTIMATE_KEY`` [..., 7] in [0, 1] (see the module docstring)."""
+
+    def __init__(
+        self,
+        config: HealthEstimatorConfig | None = None,
+        window_key: NestedKey = PROPRIO_WINDOW_KEY,
+        estimate_key: NestedKey = HEALTH_ESTIMATE_KEY,
+    ) -> None:
+        config = config if config is not None else HealthEstimatorConfig()
+        super().__init__(HealthEstimatorNet(config), in_keys=[window_key], out_keys=[estimate_key])
+        self.config = config
+
+    @property
+    def net(self) -> HealthEstimatorNet:
+        return self.module
+
+    def env_transforms(self) -> Compose:
+        """The env transforms that keep this estimator's window (put them first in the env's ``Compose``)."""
+        return proprio_window(self.config.window)
+
+    def save_pretrained(self, directory: str | os.PathLike) -> None:
+        """Weights and ``config.json``, in the policy's checkpoint format (``hvla.modules.policy.write_pretrained``)."""
+        write_pretrained(directory, self.state_dict(), self.config.to_dict())
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, weights_digest: str | None = None) -> "HealthEstimator":
+        """Load a ``save_pretrained`` directory (verified; ``weights_digest`` demands those weights), in eval mode."""
+        manifest, tensors, _ = read_checkpoint(directory, weights_digest)
+        try:
+            config = HealthEstimatorConfig.from_dict(manifest["config"])
+        except ValueError as err:
+            raise ValueError(f"{directory} is not a health estimator checkpoint: {err}") from None
+        estimator = cls(config)
+        estimator.load_state_dict(tensors)
+        return estimator.eval()

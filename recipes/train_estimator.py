@@ -1,0 +1,82 @@
+"""Record episodes under random health and fit a HealthEstimator to the true health of every frame.
+
+    python recipes/train_estimator.py                                   # expert episodes, the defaults
+    python recipes/train_estimator.py --episodes 40 --validation_episodes 10 --fit.steps 200   # a quick look
+    python recipes/train_estimator.py --policy checkpoints/health_residual_dagger --policy_share 0.25
+    python recipes/train_estimator.py --help                            # every setting (hvla/configs/train_estimator.py)
+
+Episodes start from random tasks and training init states under --health (single and several
+joints, continuous weakness, onsets mid-episode), played by the scripted expert (or, for
+--policy_share of them, by --policy told the truth) with DART noise on the executed actions so
+the arm moves in many directions. Each frame's label is the health in force at that frame.
+Writes the estimator to <output>/model (``HealthEstimator.from_pretrained``; ``recipes/evaluate.py
+--health "[truth, estimated=<output>/model]"`` acts on it) and, from held-out episodes on the
+evaluation init states, <output>/report: the steady-state error per joint and weakness, the lag
+after onsets, the error by joint motion, the loss curve and an onset plot.
+"""
+
+import time
+
+import pandas as pd
+import torch
+
+import hvla  # noqa: F401  (headless rendering)
+from hvla.agents import ProprioEpisodes
+from hvla.configs import parse_config
+from hvla.configs.train_estimator import TrainEstimatorConfig
+from hvla.modules import HealthEstimator
+from hvla.trainers.estimator import (
+    error_by_joint,
+    error_by_motion,
+    estimate,
+    fit,
+    onset_lag_summary,
+    onset_lags,
+    plot_onsets,
+    record_frames,
+)
+
+
+def main(config: TrainEstimatorConfig) -> None:
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    expert = ProprioEpisodes(config.estimator.window, backend=config.env)
+    plan, policy_episodes = config.training_plan(), config.policy_episodes
+    parts = [record_frames(plan[policy_episodes:], expert, config.workers, config.output)]
+    if policy_episodes:
+        policy = ProprioEpisodes(config.estimator.window, config.policy, config.env)
+        parts.append(record_frames(plan[:policy_episodes], policy, config.workers, config.output))
+    train = torch.cat(parts)
+    held_out = record_frames(config.validation_plan(), expert, config.workers, config.output)
+    print(f"recorded {len(train)} training and {len(held_out)} held-out frames in {time.perf_counter() - start:.0f} s")
+
+    estimator = HealthEstimator(config.estimator)
+    losses = fit(estimator, train, config.fit)
+    estimator.save_pretrained(config.output / "model")
+    print(
+        f"fitted in {config.fit.steps} steps: loss {sum(losses[:50]) / 50:.4f} -> {sum(losses[-50:]) / 50:.4f}; "
+        f"saved to {config.output / 'model'}"
+    )
+
+    report = config.output / "report"
+    report.mkdir(parents=True, exist_ok=True)
+    estimates = estimate(estimator, held_out)
+    pd.DataFrame({"step": range(1, len(losses) + 1), "loss": losses}).to_csv(report / "loss.csv", index=False)
+    per_joint = error_by_joint(held_out, estimates)
+    per_joint.to_csv(report / "per_joint_error.csv", index=False)
+    lags = onset_lags(held_out, estimates)
+    lags.to_csv(report / "onset_lags.csv", index=False)
+    lag_summary = onset_lag_summary(lags)
+    lag_summary.to_csv(report / "onset_lag_summary.csv", index=False)
+    motion = error_by_motion(held_out, estimates)
+    motion.to_csv(report / "error_by_motion.csv", index=False)
+    plot = plot_onsets(held_out, estimates, report / "onset_plot.png")
+    overall = per_joint[per_joint["weakness_bin"] == "all"].set_index("joint")["mae"]
+    print("steady-state MAE per joint (held out):", " ".join(f"J{j} {mae:.3f}" for j, mae in overall.items()))
+    print(lag_summary.round(2).to_string(index=False))
+    print(motion.round(3).to_string(index=False))
+    print(f"report in {report} (onset plot {plot}); {time.perf_counter() - start:.0f} s in all")
+
+
+if __name__ == "__main__":
+    main(parse_config(TrainEstimatorConfig))

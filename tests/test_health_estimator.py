@@ -1,0 +1,163 @@
+"""Tests of the health estimator: its env window, fitting, bad inputs, the key-configured policy and the evaluator's agent."""
+
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+from test_modules import observation, tiny_policy
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+from hvla.agents import ProprioEpisodes
+from hvla.configs import parse_config
+from hvla.configs.evaluate import EvaluateConfig
+from hvla.data.collection import EpisodeSpec
+from hvla.envs import DegradedArmEnv, ExecutionNoise, proprio_window
+from hvla.evaluation import CheckpointAgent, Condition, grid_episodes
+from hvla.evaluation.runner import EpisodeRunner
+from hvla.health import health_from_weakness
+from hvla.keys import HEALTH_ESTIMATE_KEY, HEALTH_KEY, PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
+from hvla.modules import HealthConditionedVLA, HealthEstimator, HealthEstimatorConfig
+from hvla.trainers.estimator import FitConfig, estimate, fit, onset_lags, record_frames
+
+WINDOW = 6
+ONSET = 20
+#: The shoulder carries the arm: weakened, it sags as soon as it fails.
+WEAK_JOINT = 1
+
+
+@pytest.fixture(scope="module")
+def onset_frames() -> TensorDict:
+    """Two expert episodes of task 0: one healthy, one with J1 at w=0.8 from step 20 on."""
+    starts = [
+        EpisodeSpec.make(0, 0, torch.ones(7).numpy()),
+        EpisodeSpec.make(0, 1, health_from_weakness(WEAK_JOINT, 0.8), onset_step=ONSET),
+    ]
+    return record_frames(starts, ProprioEpisodes(WINDOW))
+
+
+def small_estimator() -> HealthEstimator:
+    torch.manual_seed(0)
+    return HealthEstimator(HealthEstimatorConfig(window=WINDOW, hidden_dims=(64,)))
+
+
+def test_the_window_holds_the_executed_actions_and_restarts_with_each_episode():
+    noise = ExecutionNoise()
+    env = TransformedEnv(
+        DegradedArmEnv(num_envs=2, cameras=(), max_episode_steps=3), Compose(proprio_window(3), noise, InitTracker())
+    )
+    noise.start_episode(0.5, seed=0)
+    rollout = env.rollout(5, break_when_any_done=False)
+    window = rollout["next", *PROPRIO_WINDOW_KEY]
+    assert window.shape == (2, 5, 3, PROPRIO_FRAME_DIM)
+    assert env.observation_spec[PROPRIO_WINDOW_KEY].shape == (2, 3, PROPRIO_FRAME_DIM)
+    executed = window[:, :, -1, -7:]
+    commanded = rollout["action"].clamp(-1, 1)
+    assert not torch.allclose(executed[..., :6], commanded[..., :6])  # the noise is in the window, not the command
+    assert torch.equal(executed[..., 6], commanded[..., 6])  # the gripper is never perturbed
+    assert torch.equal(window[:, 1, -2, -7:], executed[:, 0])  # the window slides
+    assert torch.equal(
+        window[:, 3, :, -7:], torch.zeros(2, 3, 7).index_copy(1, torch.tensor([2]), executed[:, 3:4])
+    )  # reset at 3
+
+
+def test_a_tiny_fit_lowers_its_loss(onset_frames):
+    losses = fit(small_estimator(), onset_frames, FitConfig(steps=80, batch_size=64, lr=3e-3))
+    assert sum(losses[-10:]) / 10 < 0.5 * sum(losses[:10]) / 10
+
+
+def test_the_estimate_moves_after_an_onset(onset_frames):
+    estimator = small_estimator()
+    fit(estimator, onset_frames, FitConfig(steps=400, batch_size=64, lr=3e-3))
+    estimates = estimate(estimator, onset_frames)[:, WEAK_JOINT]
+    onset_episode = onset_frames["episode"] == 1
+    before = estimates[onset_episode & (onset_frames["step"] <= ONSET)]
+    after = estimates[onset_episode & (onset_frames["step"] > ONSET + WINDOW)]
+    assert before.mean() > 0.8 and after.mean() < before.mean() - 0.3
+    lags = onset_lags(onset_frames, estimate(estimator, onset_frames))
+    assert list(lags["joint"]) == [WEAK_JOINT] and lags["lag"].iloc[0] <= 2 * WINDOW
+
+
+@pytest.mark.parametrize(
+    ("window", "message"),
+    [
+        (torch.zeros(WINDOW, PROPRIO_FRAME_DIM - 1), r"must be \[\.\.\., 6, 29\].*got shape \(6, 28\)"),
+        (torch.zeros(WINDOW - 1, PROPRIO_FRAME_DIM), r"got shape \(5, 29\).*proprio_window\(6\)"),
+        (torch.zeros(WINDOW, PROPRIO_FRAME_DIM).index_fill(0, torch.tensor([2]), float("nan")), r"NaN or inf.*steps \[2\]"),
+    ],
+)
+def test_bad_windows_fail_clearly(window, message):
+    with pytest.raises(ValueError, match=message):
+        small_estimator()(TensorDict({PROPRIO_WINDOW_KEY: window}))
+
+
+def test_the_estimator_round_trips_and_is_told_apart_from_a_policy(tmp_path):
+    estimator = small_estimator()
+    estimator.save_pretrained(tmp_path / "estimator")
+    window = TensorDict({PROPRIO_WINDOW_KEY: torch.randn(3, WINDOW, PROPRIO_FRAME_DIM)}, batch_size=[3])
+    loaded = HealthEstimator.from_pretrained(tmp_path / "estimator")
+    assert torch.equal(loaded(window.clone())[HEALTH_ESTIMATE_KEY], estimator.eval()(window.clone())[HEALTH_ESTIMATE_KEY])
+    tiny_policy().save_pretrained(tmp_path / "policy")
+    with pytest.raises(ValueError, match="not a health estimator checkpoint"):
+        HealthEstimator.from_pretrained(tmp_path / "policy")
+
+
+def test_the_key_configured_policy_reads_the_estimate_not_the_truth():
+    truthful = tiny_policy()
+    for parameter in truthful.stage("health_projector").parameters():  # zero at first: make it matter
+        torch.nn.init.normal_(parameter, std=0.5)
+    estimating = HealthConditionedVLA(truthful.config, health_key=HEALTH_ESTIMATE_KEY).eval()
+    estimating.load_state_dict(truthful.state_dict())
+    assert HEALTH_ESTIMATE_KEY in estimating.in_keys and HEALTH_KEY not in estimating.in_keys
+    inputs = observation(2)
+    inputs[HEALTH_ESTIMATE_KEY] = inputs[HEALTH_KEY].clone()
+    reference = estimating(inputs.clone())["vla_action", "chunk"]
+    assert torch.allclose(reference, truthful(inputs.clone())["vla_action", "chunk"])
+    other_truth = inputs.clone().set(HEALTH_KEY, torch.ones(2, 7))
+    assert torch.equal(estimating(other_truth)["vla_action", "chunk"], reference)
+    other_estimate = inputs.clone().set(HEALTH_ESTIMATE_KEY, torch.zeros(2, 7))
+    assert not torch.allclose(estimating(other_estimate)["vla_action", "chunk"], reference)
+
+
+def test_evaluate_adds_an_estimating_agent_keyed_by_the_estimator_weights(tmp_path):
+    small_estimator().save_pretrained(tmp_path / "estimator")
+    args = [
+        "--checkpoint",
+        "[base=checkpoints/base, ours=checkpoints/health_residual_dagger]",
+        "--device",
+        "cpu",
+        "--health",
+        f"[truth, estimated={tmp_path / 'estimator'}]",
+        "--tasks",
+        "[0]",
+        "--joints",
+        "[1]",
+        "--episodes",
+        "1",
+    ]
+    agents = parse_config(EvaluateConfig, args).agents()
+    assert [agent.name for agent in agents] == ["base", "ours", "ours-estimated"]
+    ours, estimating = agents[1], agents[2]
+    assert "health_estimator" not in ours.identity() and not ours.env_transforms()
+    assert estimating.identity()["health_estimator"]["weights"] == estimating.estimator_weights
+    assert estimating.identity()["weights"] == ours.identity()["weights"]
+    retrained = small_estimator()
+    torch.nn.init.zeros_(retrained.net.mlp[0].weight)
+    retrained.save_pretrained(tmp_path / "estimator")
+    assert dataclasses.replace(estimating).identity() != estimating.identity()
+    with pytest.raises(ValueError, match="health-blind"):
+        dataclasses.replace(agents[0], health_estimator=tmp_path / "estimator")
+
+
+def test_the_estimating_agent_plays_an_onset_episode_with_an_estimate_every_step(tmp_path):
+    tiny_policy().save_pretrained(tmp_path / "policy")
+    small_estimator().save_pretrained(tmp_path / "estimator")
+    agent = CheckpointAgent(tmp_path / "policy", "tiny-estimated", health_estimator=tmp_path / "estimator")
+    episode = grid_episodes([Condition.single(WEAK_JOINT, 0.5, onset_step=3)], [0], 1, run_seed=0, first_init_state=30)[0]
+    runner = EpisodeRunner(agent, max_episode_steps=6)
+    try:
+        rollout = runner.rollout(episode)
+    finally:
+        runner.close()
+    assert rollout[HEALTH_ESTIMATE_KEY].shape == (6, 7)  # the estimate each step acted on
+    assert rollout["next", *HEALTH_KEY][-1, WEAK_JOINT] == 0.5  # the onset struck; the policy saw only the estimate
