@@ -2,7 +2,7 @@
 
     python recipes/train_estimator.py                                   # expert episodes, the defaults
     python recipes/train_estimator.py --episodes 40 --validation_episodes 10 --fit.steps 200   # a quick look
-    python recipes/train_estimator.py --policy checkpoints/health_residual_dagger --policy_share 0.25
+    python recipes/train_estimator.py --policy checkpoints/health_residual_dagger --policy_share 0.1
     python recipes/train_estimator.py --help                            # every setting (hvla/configs/train_estimator.py)
 
 Episodes start from random tasks and training init states under --health (single and several
@@ -12,7 +12,8 @@ the arm moves in many directions. Each frame's label is the health in force at t
 Writes the estimator to <output>/model (``HealthEstimator.from_pretrained``; ``recipes/evaluate.py
 --health "[truth, estimated=<output>/model]"`` acts on it) and, from held-out episodes on the
 evaluation init states, <output>/report: the steady-state error per joint and weakness, the lag
-after onsets, the error by joint motion, the loss curve and an onset plot.
+after onsets, the error by joint motion, the loss curve and an onset plot; with --policy, also
+that policy acting on the new estimate through --onset_examples held-out onsets (policy_onset_plot.png).
 """
 
 import time
@@ -39,15 +40,16 @@ from hvla.trainers.estimator import (
 
 def main(config: TrainEstimatorConfig) -> None:
     torch.set_num_threads(1)
+    torch.manual_seed(config.seed)
     start = time.perf_counter()
     expert = ProprioEpisodes(config.estimator.window, backend=config.env)
     plan, policy_episodes = config.training_plan(), config.policy_episodes
-    parts = [record_frames(plan[policy_episodes:], expert, config.workers, config.output)]
+    parts = [record_frames(plan[policy_episodes:], expert, config.workers, config.output, progress=True)]
     if policy_episodes:
         policy = ProprioEpisodes(config.estimator.window, config.policy, config.env)
-        parts.append(record_frames(plan[:policy_episodes], policy, config.workers, config.output))
+        parts.append(record_frames(plan[:policy_episodes], policy, config.workers, config.output, progress=True))
     train = torch.cat(parts)
-    held_out = record_frames(config.validation_plan(), expert, config.workers, config.output)
+    held_out = record_frames(config.validation_plan(), expert, config.workers, config.output, progress=True)
     print(f"recorded {len(train)} training and {len(held_out)} held-out frames in {time.perf_counter() - start:.0f} s")
 
     estimator = HealthEstimator(config.estimator)
@@ -71,8 +73,14 @@ def main(config: TrainEstimatorConfig) -> None:
     motion = error_by_motion(held_out, estimates)
     motion.to_csv(report / "error_by_motion.csv", index=False)
     plot = plot_onsets(held_out, estimates, report / "onset_plot.png")
-    overall = per_joint[per_joint["weakness_bin"] == "all"].set_index("joint")["mae"]
-    print("steady-state MAE per joint (held out):", " ".join(f"J{j} {mae:.3f}" for j, mae in overall.items()))
+    onset_plan = config.policy_onset_plan()
+    if onset_plan:
+        acting = ProprioEpisodes(config.estimator.window, config.policy, config.env, health_estimator=config.output / "model")
+        played = record_frames(onset_plan, acting, config.workers, config.output, progress=True)
+        plot_onsets(played, estimate(estimator, played), report / "policy_onset_plot.png", examples=len(onset_plan))
+    for rows in ("degraded", "healthy"):
+        mae = per_joint[per_joint["weakness_bin"] == rows].set_index("joint")["mae"]
+        print(f"steady-state MAE per joint, {rows} frames (held out):", " ".join(f"J{j} {e:.3f}" for j, e in mae.items()))
     print(lag_summary.round(2).to_string(index=False))
     print(motion.round(3).to_string(index=False))
     print(f"report in {report} (onset plot {plot}); {time.perf_counter() - start:.0f} s in all")

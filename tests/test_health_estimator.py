@@ -161,3 +161,14 @@ def test_the_estimating_agent_plays_an_onset_episode_with_an_estimate_every_step
         runner.close()
     assert rollout[HEALTH_ESTIMATE_KEY].shape == (6, 7)  # the estimate each step acted on
     assert rollout["next", *HEALTH_KEY][-1, WEAK_JOINT] == 0.5  # the onset struck; the policy saw only the estimate
+
+
+def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_estimate(tmp_path):
+    tiny_policy().save_pretrained(tmp_path / "policy")
+    small_estimator().save_pretrained(tmp_path / "estimator")
+    start = EpisodeSpec.make(0, 30, health_from_weakness(WEAK_JOINT, 0.5), onset_step=5)
+    source = ProprioEpisodes(WINDOW, tmp_path / "policy", health_estimator=tmp_path / "estimator")
+    frames = record_frames([start], source)
+    rollout = source()(start)
+    assert frames["window"].shape[1:] == (WINDOW, PROPRIO_FRAME_DIM) and len(frames) == rollout.shape[0]
+    assert HEALTH_ESTIMATE_KEY in rollout.keys(True) and frames["health"][-1, WEAK_JOINT] == 0.5

@@ -15,15 +15,15 @@ from typing import Protocol
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy
 from hvla.data.features import EXECUTED_ACTION_KEY, SOURCE_KEY, Source
 from hvla.devices import OnDevice
 from hvla.envs import MAX_EPISODE_STEPS, DegradedArmEnv, EnvBackend, ExecutionNoise, FailureOnset, proprio_window
-from hvla.keys import ACTION_KEY, CAMERAS, CHUNK_SIZE
-from hvla.modules import ChunkedPolicy, HealthConditionedVLA
+from hvla.keys import ACTION_KEY, CAMERAS, CHUNK_SIZE, HEALTH_ESTIMATE_KEY, HEALTH_KEY
+from hvla.modules import ChunkedPolicy, HealthConditionedVLA, HealthEstimator
 
 
 class EpisodeStart(Protocol):
@@ -143,24 +143,31 @@ class PolicyFirstEpisodes:
 @dataclass(frozen=True)
 class ProprioEpisodes:
     """Episodes whose every frame carries the proprioception window (``hvla.envs.proprio_window``) a health
-    estimator reads: played by the expert, or by a checkpoint told the true health when ``checkpoint`` is
-    given, with a start's ``execution_noise`` on the executed actions (the window holds those), no cameras
-    for the expert. The data of ``recipes/train_estimator.py``."""
+    estimator reads: played by the expert, or by a checkpoint when ``checkpoint`` is given (told the true
+    health, or acting on the estimate of ``health_estimator``), with a start's ``execution_noise`` on the
+    executed actions (the window holds those), no cameras for the expert. The data of ``recipes/train_estimator.py``."""
 
     window: int
     checkpoint: Path | None = None
     backend: EnvBackend = EnvBackend()
+    health_estimator: Path | None = None
 
     def __call__(self):
         torch.set_num_threads(1)
         cameras, image_size = (), 128
         if self.checkpoint is not None:
-            model = _load_on_device(self.checkpoint, "cpu", "fp32")
-            cameras, image_size = CAMERAS, model.module.config.backbone.image_size
+            health_key = HEALTH_KEY if self.health_estimator is None else HEALTH_ESTIMATE_KEY
+            model = HealthConditionedVLA.from_pretrained(self.checkpoint, health_key=health_key)
+            cameras, image_size = CAMERAS, model.config.backbone.image_size
         base = self.backend.make_env(cameras=cameras, image_size=image_size, render_every=1 if not cameras else CHUNK_SIZE)
         noise = ExecutionNoise()
         env = TransformedEnv(base, Compose(proprio_window(self.window), noise, InitTracker()))
-        policy = ExpertPolicy(env) if self.checkpoint is None else ChunkedPolicy(model)
+        if self.checkpoint is None:
+            policy = ExpertPolicy(env)
+        elif self.health_estimator is None:
+            policy = ChunkedPolicy(model)
+        else:
+            policy = TensorDictSequential(HealthEstimator.from_pretrained(self.health_estimator), ChunkedPolicy(model))
 
         def run(start: EpisodeStart) -> TensorDictBase:
             noise.start_episode(getattr(start, "execution_noise", 0.0), getattr(start, "seed", 0))

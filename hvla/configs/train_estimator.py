@@ -38,14 +38,16 @@ class TrainEstimatorConfig:
     # The estimator goes to <output>/model, the report (CSVs, onset plot) to <output>/report.
     output: Path = Path("outputs/estimator")
     # Training episodes (training init states) and held-out episodes (evaluation init states, no noise) of the report.
-    episodes: int = 1000
-    validation_episodes: int = 150
+    episodes: int = 300
+    validation_episodes: int = 60
     health: EstimatorHealth = field(default_factory=EstimatorHealth)
     # Each training episode's DART noise std on the executed actions is drawn uniformly in [0, execution_noise].
     execution_noise: float = 0.3
     # A health-conditioned checkpoint that plays a share of the training episodes told the true health (null: the expert only).
     policy: Path | None = None
-    policy_share: float = 0.25
+    policy_share: float = 0.1
+    # --policy only: held-out onset episodes it then plays acting on the new estimate, drawn in report/policy_onset_plot.png.
+    onset_examples: int = 4
     estimator: HealthEstimatorConfig = field(default_factory=HealthEstimatorConfig)
     fit: FitConfig = field(default_factory=FitConfig)
     # Processes playing episodes.
@@ -60,6 +62,7 @@ class TrainEstimatorConfig:
             0.0 <= self.execution_noise <= 1.0, f"--execution_noise must lie in [0, 1] action units, got {self.execution_noise}"
         )
         require(0.0 <= self.policy_share <= 1.0, f"--policy_share must lie in [0, 1], got {self.policy_share}")
+        require(self.onset_examples >= 0, f"--onset_examples must be >= 0, got {self.onset_examples}")
         require(self.policy is None or (self.policy / "config.json").is_file(), f"--policy {self.policy}: no checkpoint there")
         for name in ("steps", "batch_size"):
             require(getattr(self.fit, name) >= 1, f"--fit.{name} must be >= 1, got {getattr(self.fit, name)}")
@@ -79,3 +82,8 @@ class TrainEstimatorConfig:
     def validation_plan(self) -> list[EpisodeSpec]:
         """Held-out episodes: evaluation init states, another seed, no noise (as the policy is deployed)."""
         return random_plan(self.validation_episodes, self.health, EVAL_INIT_STATES, seed=self.seed + 1)
+
+    def policy_onset_plan(self) -> list[EpisodeSpec]:
+        """The first ``onset_examples`` held-out episodes with an onset (none without --policy)."""
+        onsets = [spec for spec in self.validation_plan() if spec.onset_step is not None]
+        return onsets[: self.onset_examples] if self.policy is not None else []

@@ -16,6 +16,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
+from tqdm import tqdm
 
 from hvla.agents.episodes import EpisodeJob, EpisodeRunnerFactory, EpisodeStart, play_job
 from hvla.evaluation.executors import make_executor, run_jobs
@@ -36,7 +37,7 @@ MOTION_BINS = (0.0, 0.005, 0.02, 0.05, np.inf)
 class FitConfig:
     """How the estimator is fitted (Adam on smooth L1 to the true health)."""
 
-    steps: int = 12000
+    steps: int = 6000
     batch_size: int = 256
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -59,16 +60,18 @@ def frames_of(rollout: TensorDictBase, episode: int, onset_step: int | None) -> 
 
 
 def record_frames(
-    starts: Sequence[EpisodeStart], factory: EpisodeRunnerFactory, workers: int = 1, folder: Path = Path(".")
+    starts: Sequence[EpisodeStart],
+    factory: EpisodeRunnerFactory,
+    workers: int = 1,
+    folder: Path = Path("."),
+    progress: bool = False,
 ) -> TensorDict:
     """Play ``starts`` with the runner ``factory`` builds (on ``workers`` processes, inline for one); their frames."""
     executor = make_executor("inline" if workers == 1 else "process", workers, folder)
     try:
         jobs = [EpisodeJob(factory, start) for start in starts]
-        parts = [
-            frames_of(rollout, index, getattr(job.start, "onset_step", None))
-            for index, (job, rollout) in enumerate(run_jobs(executor, play_job, jobs, ordered=True))
-        ]
+        played = tqdm(run_jobs(executor, play_job, jobs, ordered=True), total=len(jobs), unit="episode", disable=not progress)
+        parts = [frames_of(rollout, index, getattr(job.start, "onset_step", None)) for index, (job, rollout) in enumerate(played)]
     finally:
         executor.close()
     return torch.cat(parts)
@@ -131,12 +134,15 @@ def _weakness_bin(weakness: pd.Series) -> pd.Series:
 
 
 def error_by_joint(frames: TensorDict, estimates: torch.Tensor) -> pd.DataFrame:
-    """Steady-state mean absolute error per joint and weakness bin (frames ``SETTLE_STEPS`` after a start or onset)."""
+    """Steady-state mean absolute error per joint and weakness bin, over its degraded frames and over all
+    (frames ``SETTLE_STEPS`` after a start or onset)."""
     table = _long_table(frames, estimates)
     steady = table[table["since_change"] >= SETTLE_STEPS].assign(weakness_bin=lambda t: _weakness_bin(t["weakness"]))
     summary = steady.groupby(["joint", "weakness_bin"])["error"].agg(mae="mean", frames="size").reset_index()
-    overall = steady.groupby("joint")["error"].agg(mae="mean", frames="size").reset_index().assign(weakness_bin="all")
-    return pd.concat([summary, overall]).sort_values(["joint", "weakness_bin"]).reset_index(drop=True)
+    degraded = steady[steady["weakness"] > 0].groupby("joint")["error"].agg(mae="mean", frames="size").reset_index()
+    overall = steady.groupby("joint")["error"].agg(mae="mean", frames="size").reset_index()
+    parts = [summary, degraded.assign(weakness_bin="degraded"), overall.assign(weakness_bin="all")]
+    return pd.concat(parts).sort_values(["joint", "weakness_bin"]).reset_index(drop=True)
 
 
 def onset_lags(frames: TensorDict, estimates: torch.Tensor, tolerance: float = ONSET_TOLERANCE) -> pd.DataFrame:
