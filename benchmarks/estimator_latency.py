@@ -9,28 +9,16 @@ one of the default config: the cost depends on the shape, not on the weights.
 
 import argparse
 import statistics
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from policy_latency import median_ms  # this folder is on sys.path when the script runs
 from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from hvla.envs import DegradedArmEnv
 from hvla.keys import PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
 from hvla.modules import HealthEstimator
-
-
-def median_ms(call: Callable[[], object], warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        call()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
 
 
 def env_step_ms(transforms: list, steps: int) -> float:
