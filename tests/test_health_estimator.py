@@ -11,6 +11,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from hvla.agents import ProprioEpisodes
 from hvla.configs import parse_config
 from hvla.configs.evaluate import EvaluateConfig
+from hvla.configs.train_estimator import TrainEstimatorConfig
 from hvla.data.collection import EpisodeSpec
 from hvla.envs import DegradedArmEnv, ExecutionNoise, proprio_window
 from hvla.evaluation import CheckpointAgent, Condition, grid_episodes
@@ -89,6 +90,16 @@ def test_the_estimate_moves_after_an_onset(onset_frames):
 def test_bad_windows_fail_clearly(window, message):
     with pytest.raises(ValueError, match=message):
         small_estimator()(TensorDict({PROPRIO_WINDOW_KEY: window}))
+
+
+def test_joints_it_does_not_estimate_read_healthy(onset_frames):
+    estimator = HealthEstimator(HealthEstimatorConfig(window=WINDOW, hidden_dims=(16,), joints=(WEAK_JOINT,)))
+    fit(estimator, onset_frames, FitConfig(steps=5, batch_size=16))
+    estimates = estimate(estimator, onset_frames)
+    assert torch.equal(estimates[:, [j for j in range(7) if j != WEAK_JOINT]], torch.ones(len(onset_frames), 6))
+    assert (estimates[:, WEAK_JOINT] < 1).all()
+    with pytest.raises(ValueError, match="joints must be distinct joint ids"):
+        HealthEstimatorConfig(joints=(1, 1))
 
 
 def test_the_estimator_round_trips_and_is_told_apart_from_a_policy(tmp_path):
@@ -172,3 +183,25 @@ def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_es
     rollout = source()(start)
     assert frames["window"].shape[1:] == (WINDOW, PROPRIO_FRAME_DIM) and len(frames) == rollout.shape[0]
     assert HEALTH_ESTIMATE_KEY in rollout.keys(True) and frames["health"][-1, WEAK_JOINT] == 0.5
+
+
+@pytest.mark.parametrize(
+    ("config_class", "args", "message"),
+    [
+        (TrainEstimatorConfig, ["--episodes", "0"], "--episodes must be >= 1"),
+        (TrainEstimatorConfig, ["--policy_share", "2"], "--policy_share must lie in"),
+        (TrainEstimatorConfig, ["--execution_noise", "1.5"], "--execution_noise must lie in"),
+        (TrainEstimatorConfig, ["--fit.steps", "0"], "--fit.steps must be >= 1"),
+        (TrainEstimatorConfig, ["--policy", "nowhere"], "--policy nowhere: no checkpoint there"),
+        (TrainEstimatorConfig, ["--estimator.window", "1"], "window must be >= 2"),
+        (
+            EvaluateConfig,
+            ["--checkpoint", "[checkpoints/health_residual_dagger]", "--health", "[estimated]"],
+            "NAME=ESTIMATOR_DIR",
+        ),
+        (EvaluateConfig, ["--checkpoint", "[checkpoints/base]", "--health", "[]"], "--health names no health source"),
+    ],
+)
+def test_bad_flags_stop_at_parse_time(config_class, args, message):
+    with pytest.raises(SystemExit, match=message):
+        parse_config(config_class, args)

@@ -221,16 +221,21 @@ class HealthEstimatorConfig:
     #: Steps of motion the estimate reads (20 Hz: 16 steps are 0.8 s).
     window: int = 16
     hidden_dims: tuple[int, ...] = (256, 256)
+    #: The joints it estimates; the others it reports healthy (1), e.g. joints whose weakness the motion does not show.
+    joints: tuple[int, ...] = tuple(range(7))
 
     def __post_init__(self) -> None:
         self.hidden_dims = tuple(self.hidden_dims)
+        self.joints = tuple(self.joints)
+        if not self.joints or len(set(self.joints)) != len(self.joints) or not all(0 <= j < 7 for j in self.joints):
+            raise ValueError(f"HealthEstimatorConfig: joints must be distinct joint ids in 0..6, got {self.joints}")
         if self.window < 2:
             raise ValueError(f"HealthEstimatorConfig: window must be >= 2 steps (motion needs two), got {self.window}")
         if not self.hidden_dims or min(self.hidden_dims) < 1:
             raise ValueError(f"HealthEstimatorConfig: hidden_dims must be positive widths, got {self.hidden_dims}")
 
     def to_dict(self) -> dict[str, Any]:
-        return {"type": self.TYPE, "window": self.window, "hidden_dims": list(self.hidden_dims)}
+        return {"type": self.TYPE, "window": self.window, "hidden_dims": list(self.hidden_dims), "joints": list(self.joints)}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "HealthEstimatorConfig":

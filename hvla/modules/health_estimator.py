@@ -40,12 +40,16 @@ def window_features(window: torch.Tensor) -> torch.Tensor:
 
 
 class HealthEstimatorNet(nn.Module):
-    """[..., K, 29] proprioception windows -> [..., 7] health in [0, 1]."""
+    """[..., K, 29] proprioception windows -> [..., 7] health in [0, 1] (1 for the joints it does not estimate)."""
 
     def __init__(self, config: HealthEstimatorConfig) -> None:
         super().__init__()
         self.window = config.window
         self.normalizer = BoundsQ99Normalizer(FEATURE_DIM)
+        estimated = torch.zeros(NUM_JOINTS, dtype=torch.bool)
+        estimated[list(config.joints)] = True
+        # Derived from the config, so not saved: a checkpoint cannot contradict its config here.
+        self.register_buffer("estimated", estimated, persistent=False)
         self.mlp = MLP(
             in_features=config.window * FEATURE_DIM,
             out_features=NUM_JOINTS,
@@ -76,14 +80,11 @@ class HealthEstimatorNet(nn.Module):
         q01, q99 = torch.quantile(features, torch.tensor([0.01, 0.99]), dim=0)
         self.normalizer.set_statistics(q01, q99, "health estimator features")
 
-    def logits(self, window: torch.Tensor) -> torch.Tensor:
-        """The pre-sigmoid estimate [..., 7] (what a training loss reads)."""
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
         self.check_window(window)
         features = self.normalizer.normalize(window_features(window), clip=False)
-        return self.mlp(features.flatten(-2))
-
-    def forward(self, window: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.logits(window))
+        estimate = torch.sigmoid(self.mlp(features.flatten(-2)))
+        return torch.where(self.estimated, estimate, torch.ones_like(estimate))
 
 
 class HealthEstimator(TensorDictModule):

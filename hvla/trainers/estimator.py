@@ -89,7 +89,8 @@ def fit(estimator: HealthEstimator, frames: TensorDict, config: FitConfig = FitC
     losses = []
     for _ in range(config.steps):
         index = torch.randint(len(frames), (config.batch_size,), generator=generator)
-        loss = F.smooth_l1_loss(torch.sigmoid(net.logits(frames["window"][index])), frames["health"][index], beta=0.05)
+        estimated = net.estimated
+        loss = F.smooth_l1_loss(net(frames["window"][index])[:, estimated], frames["health"][index][:, estimated], beta=0.05)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
