@@ -7,9 +7,11 @@ from hvla.modules.chunking import ChunkedPolicy
 from hvla.modules.configs import (
     ActionHeadConfig,
     CompactBackboneConfig,
+    HealthEstimatorConfig,
     HealthVLAConfig,
     Qwen2BackboneConfig,
 )
+from hvla.modules.health_estimator import HealthEstimator
 from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, GripperConvention
 from hvla.modules.policy import (
     ACTION_QUERY_FEATURES_KEY,
@@ -21,6 +23,7 @@ from hvla.modules.policy import (
     HealthConditionedVLA,
     read_checkpoint,
     weights_digest,
+    write_pretrained,
 )
 from hvla.modules.projectors import HealthProjector, HealthResidual, ProprioProjector, VisionProjector, validate_health_batch
 from hvla.modules.upstream import convert_vla_adapter
@@ -40,6 +43,8 @@ __all__ = [
     "GripperConvention",
     "HashingTokenizer",
     "HealthConditionedVLA",
+    "HealthEstimator",
+    "HealthEstimatorConfig",
     "HealthProjector",
     "HealthResidual",
     "HealthVLAConfig",
@@ -59,4 +64,5 @@ __all__ = [
     "read_checkpoint",
     "validate_health_batch",
     "weights_digest",
+    "write_pretrained",
 ]
