@@ -67,6 +67,9 @@ class ExpertConfig:
     #: in the hand and nothing shifts.
     slip_deadband: float = 0.01
     slip_limit: float = 0.05
+    #: Plan again above the bowl if it has moved more than this (m) since the plan was made: a bowl
+    #: resting unsteadily (LIBERO's on the ramekin) is still settling when the episode starts. None never does.
+    replan_after_bowl_moves: float | None = 0.005
 
 
 def expert_version(config: ExpertConfig | None = None) -> str:
@@ -95,6 +98,8 @@ class ScriptedExpert:
         self._distances: list[float] = []
         self._rotation_gain = self.config.rotation_gain
         self._bowl_offset = np.zeros(3)
+        self._planned_bowl = np.zeros(3)
+        self._replanned = False
 
     @property
     def plan(self) -> GraspCandidate | None:
@@ -111,6 +116,11 @@ class ScriptedExpert:
         health = self.sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         joints = list(self.config.rotation_gain_joints)
         self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
+        self._replanned = False
+        self._replan()
+
+    def _replan(self) -> None:
+        self._planned_bowl = self.sim.data.xpos[self.sim.target_body].copy()
         self._plan = self.planner.plan(rehearsal=self)
         self.follow(self._plan.waypoints, self._plan.bowl_offset)
 
@@ -150,6 +160,15 @@ class ScriptedExpert:
         if arrived and self._held > waypoint.hold_steps:
             self._index += 1
             self._steps_here, self._held, self._distances = 0, 0, []
+            if self._index == 1 and self._bowl_moved():
+                self._replanned = True
+                self._replan()
+
+    def _bowl_moved(self) -> bool:
+        """Whether the bowl has moved since the episode's plan, which is then made again (once)."""
+        threshold = self.config.replan_after_bowl_moves
+        moved = np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl)
+        return threshold is not None and not self._replanned and moved > threshold
 
     def _slip(self) -> np.ndarray:
         """How far (xy) the bowl sits off its planned place in the hand, less the dead band; zero when it is not in the hand."""

@@ -36,7 +36,7 @@ SETTLE_STEPS = 10
 _SETTLE_ACTION = np.r_[np.zeros(ACTION_DIM - 1), -1.0]
 #: Where the fingers close on LIBERO's bowls (m below the rim, inside its radius): their collision
 #: walls are 2 mm thin, less than the closed fingers' gap, so the fingers hold them lower, across the slope.
-BOWL_GRASP = {"grasp_depth": 0.028, "grasp_inset": 0.008}
+BOWL_GRASP = {"grasp_depth": 0.022, "grasp_inset": 0.014}
 
 
 @dataclass(frozen=True)
