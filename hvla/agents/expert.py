@@ -67,8 +67,9 @@ class ExpertConfig:
     #: in the hand and nothing shifts.
     slip_deadband: float = 0.01
     slip_limit: float = 0.05
-    #: Plan again above the bowl if it has moved more than this (m) since the plan was made: a bowl
-    #: resting unsteadily (LIBERO's on the ramekin) is still settling when the episode starts. None never does.
+    #: Plan again above the bowl if it has moved more than this (m) since the plan was made without
+    #: the arm touching it: a bowl resting unsteadily (LIBERO's on the ramekin) is still settling
+    #: when the episode starts. None never does.
     replan_after_bowl_moves: float | None = 0.005
 
 
@@ -100,6 +101,7 @@ class ScriptedExpert:
         self._bowl_offset = np.zeros(3)
         self._planned_bowl = np.zeros(3)
         self._replanned = False
+        self._bowl_touched = False
 
     @property
     def plan(self) -> GraspCandidate | None:
@@ -116,7 +118,7 @@ class ScriptedExpert:
         health = self.sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         joints = list(self.config.rotation_gain_joints)
         self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
-        self._replanned = False
+        self._replanned = self._bowl_touched = False
         self._replan()
 
     def _replan(self) -> None:
@@ -153,6 +155,8 @@ class ScriptedExpert:
 
     def _advance(self, distance: float, waypoint: Waypoint) -> None:
         self._steps_here += 1
+        if self._index == 0 and not self._bowl_touched:
+            self._bowl_touched = self.planner.arm_touches_bowl()
         self._distances.append(distance)
         arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps or self._stalled()
         if arrived:
@@ -165,10 +169,11 @@ class ScriptedExpert:
                 self._replan()
 
     def _bowl_moved(self) -> bool:
-        """Whether the bowl has moved since the episode's plan, which is then made again (once)."""
+        """Whether the bowl has moved on its own since the episode's plan, which is then made again (once)."""
         threshold = self.config.replan_after_bowl_moves
-        moved = np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl)
-        return threshold is not None and not self._replanned and moved > threshold
+        if threshold is None or self._replanned or self._bowl_touched:
+            return False
+        return bool(np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl) > threshold)
 
     def _slip(self) -> np.ndarray:
         """How far (xy) the bowl sits off its planned place in the hand, less the dead band; zero when it is not in the hand."""

@@ -132,6 +132,12 @@ class WaypointPlanner:
         _, waypoints, candidate = fallback
         return Plan(waypoints, candidate, False, bowl - waypoints[self._GRASP].position)
 
+    def arm_touches_bowl(self) -> bool:
+        """Whether the arm is in contact with the target bowl now (in the simulation, not the planner's scratch state)."""
+        data = self.sim.data
+        bodies = self.sim.model.geom_bodyid[data.contact.geom[: data.ncon]]
+        return bool(((bodies == self.sim.target_body) & self._arm_bodies[bodies[:, ::-1]]).any())
+
     def candidates(self) -> list[GraspCandidate]:
         """Every candidate plan, in preference order (the first is the nominal one)."""
         c = self.config
