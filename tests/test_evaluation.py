@@ -230,6 +230,16 @@ def test_a_healthy_only_report_has_no_joint_heatmaps(tiny_run, tmp_path):
     assert "| Healthy |" in (tmp_path / "tables" / "comparison.md").read_text()
 
 
+def test_a_report_without_paper_cells_writes_only_the_conditions_table(tiny_run, tmp_path):
+    """An onset-only run (conditions like J3-w0.5-at60) gets its per-condition table, not empty grids."""
+    out, _ = tiny_run
+    records = read_records(out / RECORDS_FILE)
+    onset = records[records["condition"] == "J3-w0.5"].assign(condition="J3-w0.5-at60")
+    written = {path.name for path in write_report(onset, tmp_path, ["expert-aware", "tiny"], levels=[0.5], joints=[3])}
+    assert "conditions.md" in written and "| J3-w0.5-at60 |" in (tmp_path / "tables" / "conditions.md").read_text()
+    assert not {"comparison.md", "per_task.md", "per_joint_tiny.md"} & written
+
+
 def test_report_draws_heatmaps_and_films_the_chosen_cells(tiny_run):
     out, _ = tiny_run
     written = write_report(read_records(out / RECORDS_FILE), out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])

@@ -207,17 +207,19 @@ def write_report(
     agents = ", ".join(f"{model} = {ids[model]}" for model in models if model in ids)
     tables, plots = out / "tables", out / "plots"
     written = []
-    for model in models:
-        written += _write_table(per_joint_table(records, model, levels, joints), tables, f"per_joint_{model}", agents)
-    written += _write_table(per_task_table(records, models, levels, joints), tables, "per_task", agents)
-    if len(models) > 1:
-        written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison", agents)
-        for model in models[1:]:
-            path = tables / f"paired_{model}_vs_{models[0]}.csv"
-            paired_differences(records, model, models[0], by_joint=True).to_csv(path, index=False)
-            written.append(path)
     conditions = condition_order(records)
     paper = {Condition().name} | {Condition.single(j, w).name for j in joints for w in levels}
+    if paper & set(conditions):  # the joint x level tables (an onset-only run has none of their cells)
+        for model in models:
+            written += _write_table(per_joint_table(records, model, levels, joints), tables, f"per_joint_{model}", agents)
+        written += _write_table(per_task_table(records, models, levels, joints), tables, "per_task", agents)
+        if len(models) > 1:
+            written += _write_table(comparison_table(records, models, levels, joints), tables, "comparison", agents)
+    for model in models[1:]:
+        path = tables / f"paired_{model}_vs_{models[0]}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        paired_differences(records, model, models[0], by_joint=True).to_csv(path, index=False)
+        written.append(path)
     others = [c for c in conditions if c not in paper]
     if others:
         written += _write_table(conditions_table(records, models, others), tables, "conditions", agents)
