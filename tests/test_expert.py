@@ -1,11 +1,15 @@
 """The scripted expert: solves the healthy tasks, and its health-aware plan beats the blind one."""
 
+import dataclasses
+
+import mujoco
 import numpy as np
 import pytest
 
 from hvla.agents.expert import ExpertConfig, ExpertPolicy, ScriptedExpert, expert_version
+from hvla.agents.planner import Waypoint
 from hvla.envs import DegradedArmEnv
-from hvla.envs.sim import ArmSim, SimConfig
+from hvla.envs.sim import DISTRACTOR_BOWL, POSITION_SCALE, ArmSim, GraspGeometry, SimConfig
 from hvla.health import health_from_weakness
 
 
@@ -123,3 +127,49 @@ def test_expert_version_names_the_configuration():
     assert expert_version() == expert_version(ExpertConfig())
     assert len({expert_version(), expert_version(ExpertConfig(stall_window=None)), expert_version(ExpertConfig(rotation_gain_joints=())),
                 expert_version(ExpertConfig(rehearse_preferred_plan=False))}) == 4
+
+
+def test_the_planner_sees_what_blocks_a_path():
+    """The nominal path is free in the scene as it is, and blocked with the other bowl where its outer finger descends."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 0, np.ones(7))
+    expert = ScriptedExpert(sim)
+    expert.reset()
+    planner, nominal = expert.planner, expert.planner.candidates()[0]
+    assert expert.plan == nominal and expert.plan_feasible
+    waypoints = planner._waypoints_for(nominal)
+    _, postures = planner._solve_path(waypoints, sim.joint_ranges(np.ones(7)), give_up=1.0)
+    path = planner._joint_path(waypoints, postures)
+    bowl_offset = sim.data.xpos[sim.target_body] - waypoints[1].position
+    assert not planner._collides(path, waypoints[1].rotation, bowl_offset)
+    beside = sim.data.xpos[sim.target_body] + 0.16 * np.array([np.cos(nominal.rim_angle), np.sin(nominal.rim_angle), 0.0])
+    address = sim.model.jnt_qposadr[sim.model.body_jntadr[sim.model.body(DISTRACTOR_BOWL).id]]
+    sim.data.qpos[address : address + 3] = beside
+    mujoco.mj_forward(sim.model, sim.data)
+    assert planner._collides(path, waypoints[1].rotation, bowl_offset)
+
+
+def test_a_tilted_bowl_measures_as_an_upright_one():
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 0, np.ones(7))
+    upright = GraspGeometry.measure(sim.model, sim.data, sim.target_body, sim.plate_body)
+    address = sim.model.jnt_qposadr[sim.model.body_jntadr[sim.target_body]]
+    sim.data.qpos[address + 3 : address + 7] = [np.cos(0.15), np.sin(0.15), 0.0, 0.0]  # 17 degrees about x
+    mujoco.mj_forward(sim.model, sim.data)
+    tilted = GraspGeometry.measure(sim.model, sim.data, sim.target_body, sim.plate_body)
+    assert tilted.bowl_height == pytest.approx(upright.bowl_height, abs=1e-6)
+    assert tilted.bowl_rim_radius == pytest.approx(upright.bowl_rim_radius, abs=1e-6)
+
+
+def test_while_carrying_the_expert_aims_the_bowl_not_the_hand():
+    """A bowl 2 cm off its planned place in the hand shifts the carry target by the 1 cm beyond the dead band."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 0, np.ones(7))
+    expert = ScriptedExpert(sim)
+    expert.reset()
+    bowl_offset = sim.data.xpos[sim.target_body] - sim.data.site_xpos[sim.tcp_site]
+    here = Waypoint(sim.data.site_xpos[sim.tcp_site].copy(), sim.data.site_xmat[sim.tcp_site].reshape(3, 3).copy(), 1.0)
+    for offset_error, expected in ((0.02, 0.01), (0.005, 0.0), (0.08, 0.0)):  # beyond the dead band, inside it, not in the hand
+        expert.follow([dataclasses.replace(here, carrying=True)], bowl_offset - [offset_error, 0, 0])
+        action = expert.act()
+        assert action[0] * POSITION_SCALE / expert.config.position_gain == pytest.approx(-expected, abs=1e-9)

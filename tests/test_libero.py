@@ -86,9 +86,10 @@ def test_failure_onset_on_libero(env):
 
 
 def test_expert_completes_a_libero_task():
+    """The bowl on the stove: a grasp low on its thin wall, and a carry that clears the cabinet."""
     env = EnvBackend("libero", fast_render=True).make_env(cameras=())
     try:
-        rollout = play(env, ExpertPolicy(env), EpisodeSpec(task_id=3, init_state_id=4, health=(1.0,) * 7))
+        rollout = play(env, ExpertPolicy(env), EpisodeSpec(task_id=7, init_state_id=0, health=(1.0,) * 7))
         assert bool(rollout["next", "success"].any()), f"no success in {rollout.shape[0]} steps"
     finally:
         env.close()

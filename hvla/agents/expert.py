@@ -60,6 +60,17 @@ class ExpertConfig:
     #: and without the rehearsal the expert switches to a turned grasp from another side that a
     #: policy sees in a few demonstrations only (``docs/data.md``).
     rehearse_preferred_plan: bool = True
+    #: While carrying, the expert aims the bowl rather than the hand: when the bowl sits more than
+    #: ``slip_deadband`` (m, in xy) off where the plan put it in the hand, the carry and release
+    #: targets shift by the excess, so a bowl that slid in the grasp still lands on the plate's
+    #: centre (LIBERO's On wants it within 3 cm). Farther off than ``slip_limit``, the bowl is not
+    #: in the hand and nothing shifts.
+    slip_deadband: float = 0.01
+    slip_limit: float = 0.05
+    #: Plan again above the bowl if it has moved more than this (m) since the plan was made without
+    #: the arm touching it: a bowl resting unsteadily (LIBERO's on the ramekin) is still settling
+    #: when the episode starts. None never does.
+    replan_after_bowl_moves: float | None = 0.005
 
 
 def expert_version(config: ExpertConfig | None = None) -> str:
@@ -87,6 +98,10 @@ class ScriptedExpert:
         self._held = 0
         self._distances: list[float] = []
         self._rotation_gain = self.config.rotation_gain
+        self._bowl_offset = np.zeros(3)
+        self._planned_bowl = np.zeros(3)
+        self._replanned = False
+        self._bowl_touched = False
 
     @property
     def plan(self) -> GraspCandidate | None:
@@ -103,12 +118,17 @@ class ScriptedExpert:
         health = self.sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         joints = list(self.config.rotation_gain_joints)
         self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
-        self._plan = self.planner.plan(rehearsal=self)
-        self.follow(self._plan.waypoints)
+        self._replanned = self._bowl_touched = False
+        self._replan()
 
-    def follow(self, waypoints: list[Waypoint]) -> None:
-        """Start acting towards the first of ``waypoints``."""
-        self._waypoints = waypoints
+    def _replan(self) -> None:
+        self._planned_bowl = self.sim.data.xpos[self.sim.target_body].copy()
+        self._plan = self.planner.plan(rehearsal=self)
+        self.follow(self._plan.waypoints, self._plan.bowl_offset)
+
+    def follow(self, waypoints: list[Waypoint], bowl_offset: np.ndarray) -> None:
+        """Start acting towards the first of ``waypoints``, planned with the grasped bowl's origin at ``bowl_offset`` from the TCP."""
+        self._waypoints, self._bowl_offset = waypoints, bowl_offset
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
 
     @property
@@ -122,7 +142,8 @@ class ScriptedExpert:
             waypoint = self._waypoints[-1]
         else:
             waypoint = self._waypoints[self._index]
-        error = waypoint.position - data.site_xpos[site]
+        target = waypoint.position - self._slip() if waypoint.carrying else waypoint.position
+        error = target - data.site_xpos[site]
         action = np.zeros(7)
         action[:3] = np.clip(self.config.position_gain * error / POSITION_SCALE, -1, 1)
         rotation = rotation_error(waypoint.rotation, data.site_xmat[site].reshape(3, 3))
@@ -134,6 +155,8 @@ class ScriptedExpert:
 
     def _advance(self, distance: float, waypoint: Waypoint) -> None:
         self._steps_here += 1
+        if self._index == 0 and not self._bowl_touched:
+            self._bowl_touched = self.planner.arm_touches_bowl()
         self._distances.append(distance)
         arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps or self._stalled()
         if arrived:
@@ -141,6 +164,25 @@ class ScriptedExpert:
         if arrived and self._held > waypoint.hold_steps:
             self._index += 1
             self._steps_here, self._held, self._distances = 0, 0, []
+            if self._index == 1 and self._bowl_moved():
+                self._replanned = True
+                self._replan()
+
+    def _bowl_moved(self) -> bool:
+        """Whether the bowl has moved on its own since the episode's plan, which is then made again (once)."""
+        threshold = self.config.replan_after_bowl_moves
+        if threshold is None or self._replanned or self._bowl_touched:
+            return False
+        return bool(np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl) > threshold)
+
+    def _slip(self) -> np.ndarray:
+        """How far (xy) the bowl sits off its planned place in the hand, less the dead band; zero when it is not in the hand."""
+        slip = self.sim.data.xpos[self.sim.target_body] - self.sim.data.site_xpos[self.sim.tcp_site] - self._bowl_offset
+        slip[2] = 0.0
+        size = float(np.linalg.norm(slip))
+        if size <= self.config.slip_deadband or size > self.config.slip_limit:
+            return np.zeros(3)
+        return slip * (1.0 - self.config.slip_deadband / size)
 
     def _stalled(self) -> bool:
         window = self.config.stall_window

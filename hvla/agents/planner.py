@@ -2,12 +2,14 @@
 
 For each candidate plan (grasp point on the rim, gripper tilt, lift height) the health-aware
 planner solves inverse kinematics for every waypoint inside the *shrunk* joint ranges, checks
-that every weak joint can hold those postures against gravity, and takes the first plan that
-passes, as the joint-space path between the IK solutions (through intermediate Cartesian
-waypoints), so the arm never asks a degraded joint for what it cannot do. When the checks
-reject the nominal (first) plan, it rehearses that plan in the simulation and keeps it if it
-succeeds: the checks are conservative, and the nominal grasp is the one a policy already knows.
-The health-blind planner returns the nominal plan. :mod:`hvla.agents.expert` follows the plan.
+that every weak joint can hold those postures against gravity and that neither the arm nor the
+bowl it carries runs into the scene along the joint-space path between the IK solutions (the
+cabinet, drawer, stove and boxes of LIBERO's layouts), and takes the first plan that passes,
+as that path (through intermediate Cartesian waypoints), so the arm never asks a degraded joint
+for what it cannot do. When the checks reject the nominal (first) plan, it rehearses that plan
+in the simulation and keeps it if it succeeds: the checks are conservative, and the nominal
+grasp is the one a policy already knows. The health-blind planner plans the same way for a
+healthy arm. :mod:`hvla.agents.expert` follows the plan.
 """
 
 from dataclasses import dataclass
@@ -27,6 +29,8 @@ if TYPE_CHECKING:
 GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
 #: What a rehearsal saves and restores: everything the next physics step depends on.
 _SIM_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+#: Deeper interpenetration (m) of the arm or the carried bowl with the scene is a collision; shallower is resting contact.
+COLLISION_DEPTH = 0.003
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,8 @@ class Waypoint:
     tolerance: float = 0.01
     max_steps: int = 40
     hold_steps: int = 0
+    #: The bowl is in the hand (lift, carry, lowering onto the plate).
+    carrying: bool = False
 
 
 @dataclass(frozen=True)
@@ -52,18 +58,20 @@ class GraspCandidate:
 
 @dataclass(frozen=True)
 class Plan:
-    """The waypoints to follow, the candidate they come from, and whether it passed the checks
-    (or its rehearsal); an infeasible plan is the candidate that came closest."""
+    """The waypoints to follow, the candidate they come from, whether it passed the checks (or its
+    rehearsal; an infeasible plan is the candidate that came closest), and where the bowl's origin
+    is planned to sit relative to the TCP once grasped (world frame)."""
 
     waypoints: list[Waypoint]
     candidate: GraspCandidate
     feasible: bool
+    bowl_offset: np.ndarray
 
 
 class Follower(Protocol):
     """What rehearses a plan: follows waypoints in the simulation, one action per step."""
 
-    def follow(self, waypoints: list[Waypoint]) -> None: ...
+    def follow(self, waypoints: list[Waypoint], bowl_offset: np.ndarray) -> None: ...
 
     def act(self) -> np.ndarray: ...
 
@@ -86,10 +94,14 @@ def rotation_error(goal: np.ndarray, current: np.ndarray) -> np.ndarray:
 class WaypointPlanner:
     """Plans one pick-and-place in ``sim`` (our suite's or LIBERO's) from its current state."""
 
+    #: The index of the grasp waypoint in :meth:`_waypoints_for`'s list.
+    _GRASP = 1
+
     def __init__(self, sim: Simulation, config: "ExpertConfig") -> None:
         self.sim = sim
         self.config = config
         self._scratch: mujoco.MjData | None = None
+        self._arm_bodies: np.ndarray | None = None
 
     def plan(self, rehearsal: Follower | None = None) -> Plan:
         """Plan from the current (just reset) simulation state; ``rehearsal`` plays a rejected nominal plan."""
@@ -98,37 +110,47 @@ class WaypointPlanner:
             raise ValueError(f"the scripted expert picks a bowl and places it on a plate; task {sim.task_id}'s goal is not one On(...)")
         if self._scratch is None or self._scratch.model is not sim.model:  # LIBERO's hard reset rebuilds the model
             self._scratch = mujoco.MjData(sim.model)
+            self._arm_bodies = _subtree(sim.model, sim.model.jnt_bodyid[list(sim.model.jnt_qposadr).index(0)])
+        self._scratch.mocap_pos[:], self._scratch.mocap_quat[:] = sim.data.mocap_pos, sim.data.mocap_quat
         health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         ranges = sim.joint_ranges(health)
         rehearse = rehearsal is not None and self.config.health_aware and self.config.rehearse_preferred_plan
+        bowl = sim.data.xpos[sim.target_body]
         fallback: tuple[float, list[Waypoint], GraspCandidate] | None = None
         for index, candidate in enumerate(self.candidates()):
             waypoints = self._waypoints_for(candidate)
+            bowl_offset = bowl - waypoints[self._GRASP].position
             residual, postures = self._solve_path(waypoints, ranges, give_up=self.config.ik_tolerance)
             if residual < self.config.ik_tolerance and self._holds_against_gravity(postures, health):
-                return Plan(self._follow_joint_path(waypoints, postures), candidate, True)
-            if index == 0 and rehearse and self._rehearsal_succeeds(waypoints, rehearsal):
-                return Plan(waypoints, candidate, True)
+                path = self._joint_path(waypoints, postures)
+                if not self._collides(path, waypoints[self._GRASP].rotation, bowl_offset):
+                    return Plan([waypoint for waypoint, _ in path], candidate, True, bowl_offset)
+            if index == 0 and rehearse and self._rehearsal_succeeds(waypoints, bowl_offset, rehearsal):
+                return Plan(waypoints, candidate, True, bowl_offset)
             if fallback is None or residual < fallback[0]:
                 fallback = (residual, waypoints, candidate)
-            if not self.config.health_aware:
-                break
         _, waypoints, candidate = fallback
-        return Plan(waypoints, candidate, False)
+        return Plan(waypoints, candidate, False, bowl - waypoints[self._GRASP].position)
+
+    def arm_touches_bowl(self) -> bool:
+        """Whether the arm is in contact with the target bowl now (in the simulation, not the planner's scratch state)."""
+        data = self.sim.data
+        bodies = self.sim.model.geom_bodyid[data.contact.geom[: data.ncon]]
+        return bool(((bodies == self.sim.target_body) & self._arm_bodies[bodies[:, ::-1]]).any())
 
     def candidates(self) -> list[GraspCandidate]:
         """Every candidate plan, in preference order (the first is the nominal one)."""
         c = self.config
         return [GraspCandidate(a, t, h) for a in c.rim_angles for t in c.tilts for h in c.lifts]
 
-    def _rehearsal_succeeds(self, waypoints: list[Waypoint], follower: Follower) -> bool:
+    def _rehearsal_succeeds(self, waypoints: list[Waypoint], bowl_offset: np.ndarray, follower: Follower) -> bool:
         """Play ``waypoints`` from the current state for an episode's length; restore the state after."""
         sim = self.sim
         if not isinstance(sim, ArmSim):  # LIBERO's env keeps state outside MjData
             return False
         saved = np.empty(mujoco.mj_stateSize(sim.model, _SIM_STATE))
         mujoco.mj_getState(sim.model, sim.data, saved, _SIM_STATE)
-        follower.follow(waypoints)
+        follower.follow(waypoints, bowl_offset)
         try:
             for _ in range(MAX_EPISODE_STEPS):
                 if not sim.step(follower.act()):
@@ -143,6 +165,7 @@ class WaypointPlanner:
     def _waypoints_for(self, candidate: GraspCandidate) -> list[Waypoint]:
         data = self.sim.data
         bowl = data.xpos[self.sim.target_body].copy()
+        bowl_up = data.xmat[self.sim.target_body].reshape(3, 3)[:, 2]
         plate = data.xpos[self.sim.plate_body].copy()
         home = data.site_xmat[self.sim.tcp_site].reshape(3, 3).copy()
         radial = np.array([np.cos(candidate.rim_angle), np.sin(candidate.rim_angle), 0.0])
@@ -155,12 +178,15 @@ class WaypointPlanner:
         tangent = np.cross([0, 0, 1.0], radial)
         grasp_rotation = _rotation_about(tangent, candidate.tilt) @ grasp_rotation
 
+        # The grasp point on the bowl as it stands (tilted or not): along its own axis and radially out.
         geometry = self.sim.grasp
-        grasp = bowl + radial * (geometry.bowl_rim_radius - 0.004)
-        grasp[2] = bowl[2] + geometry.bowl_height - 0.012
+        outward = radial - (radial @ bowl_up) * bowl_up
+        outward /= np.linalg.norm(outward)
+        height = geometry.bowl_height - geometry.grasp_depth
+        grasp = bowl + outward * (geometry.bowl_rim_radius - geometry.grasp_inset) + bowl_up * height
         offset = grasp - bowl
         release = plate + offset
-        release[2] = plate[2] + geometry.plate_height + 0.02 + offset[2]
+        release[2] = plate[2] + geometry.plate_height + 0.02 + height
         up = np.array([0.0, 0.0, 1.0])
         carry = max(bowl[2] + candidate.lift, grasp[2] + 0.06)
         above_grasp = grasp + up * 0.08
@@ -168,9 +194,9 @@ class WaypointPlanner:
             Waypoint(above_grasp, grasp_rotation, GRIPPER_OPEN, 0.01, 60),
             Waypoint(grasp, grasp_rotation, GRIPPER_OPEN, 0.004, 30),
             Waypoint(grasp, grasp_rotation, GRIPPER_CLOSE, 1.0, 10, hold_steps=8),
-            Waypoint(np.r_[grasp[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.015, 40),
-            Waypoint(np.r_[release[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.012, 60),
-            Waypoint(release, grasp_rotation, GRIPPER_CLOSE, 0.008, 30),
+            Waypoint(np.r_[grasp[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.015, 40, carrying=True),
+            Waypoint(np.r_[release[:2], carry], grasp_rotation, GRIPPER_CLOSE, 0.012, 60, carrying=True),
+            Waypoint(release, grasp_rotation, GRIPPER_CLOSE, 0.008, 30, carrying=True),
             Waypoint(release, grasp_rotation, GRIPPER_OPEN, 1.0, 8, hold_steps=6),
             Waypoint(release + up * 0.08, grasp_rotation, GRIPPER_OPEN, 0.02, 20),
         ]
@@ -249,19 +275,63 @@ class WaypointPlanner:
                 return False
         return True
 
-    def _follow_joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[Waypoint]:
-        """Insert the Cartesian poses of joint-space interpolation between consecutive IK solutions."""
+    def _joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[tuple[Waypoint, np.ndarray]]:
+        """Each waypoint with its posture, after the Cartesian poses (and postures) of joint-space
+        interpolation from the previous one."""
         model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
-        path: list[Waypoint] = []
+        path: list[tuple[Waypoint, np.ndarray]] = []
         previous = self.sim.data.qpos[:NUM_JOINTS].copy()
         for waypoint, q in zip(waypoints, postures, strict=True):
-            if np.linalg.norm(waypoint.position - (path[-1].position if path else waypoint.position)) > 0.05:
+            if np.linalg.norm(waypoint.position - (path[-1][0].position if path else waypoint.position)) > 0.05:
                 for fraction in np.linspace(0, 1, self.config.joint_path_points + 2)[1:-1]:
-                    data.qpos[:NUM_JOINTS] = previous + fraction * (q - previous)
+                    between = previous + fraction * (q - previous)
+                    data.qpos[:NUM_JOINTS] = between
                     mujoco.mj_kinematics(model, data)
-                    path.append(
-                        Waypoint(data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy(), waypoint.gripper, 0.03, 15)
-                    )
-            path.append(waypoint)
+                    pose = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
+                    path.append((Waypoint(*pose, waypoint.gripper, 0.03, 15, carrying=waypoint.carrying), between))
+            path.append((waypoint, q))
             previous = q
         return path
+
+    def _collides(self, path: list[tuple[Waypoint, np.ndarray]], grasp_rotation: np.ndarray, bowl_offset: np.ndarray) -> bool:
+        """Whether the arm, or the bowl while it is carried (held as grasped), runs into the scene at a posture of ``path``.
+
+        Contacts of the fingers with the target bowl, and of the carried bowl with the arm and the
+        plate, are the task's own.
+        """
+        sim, model, data = self.sim, self.sim.model, self._scratch
+        target, plate, arm = sim.target_body, sim.plate_body, self._arm_bodies
+        bowl_qpos = model.jnt_qposadr[model.body_jntadr[target]]
+        bowl_pose = sim.data.qpos[bowl_qpos : bowl_qpos + 7].copy()
+        # The bowl's pose in the hand's frame, constant while carried.
+        bowl_in_hand = grasp_rotation.T @ bowl_offset, grasp_rotation.T @ sim.data.xmat[target].reshape(3, 3)
+        data.qpos[:] = sim.data.qpos
+        for waypoint, q in path:
+            data.qpos[:NUM_JOINTS] = q
+            data.qpos[bowl_qpos : bowl_qpos + 7] = bowl_pose
+            if waypoint.carrying:
+                mujoco.mj_kinematics(model, data)
+                hand = data.site_xmat[sim.tcp_site].reshape(3, 3)
+                quat = np.zeros(4)
+                mujoco.mju_mat2Quat(quat, (hand @ bowl_in_hand[1]).ravel())
+                data.qpos[bowl_qpos : bowl_qpos + 7] = np.r_[data.site_xpos[sim.tcp_site] + hand @ bowl_in_hand[0], quat]
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_collision(model, data)
+            deep = data.contact.dist[: data.ncon] < -COLLISION_DEPTH
+            bodies = model.geom_bodyid[data.contact.geom[: data.ncon]]
+            on_arm, on_bowl = arm[bodies], bodies == target
+            blocked = on_arm.any(axis=1) & ~on_arm.all(axis=1) & ~on_bowl.any(axis=1)
+            if waypoint.carrying:
+                blocked |= on_bowl.any(axis=1) & ~on_arm.any(axis=1) & ~(bodies == plate).any(axis=1)
+            if np.any(deep & blocked):
+                return True
+        return False
+
+
+def _subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
+    """A mask over bodies: ``root`` and its descendants."""
+    inside = np.zeros(model.nbody, dtype=bool)
+    inside[root] = True
+    for body in range(root + 1, model.nbody):  # MuJoCo orders bodies parents first
+        inside[body] = inside[model.body_parentid[body]]
+    return inside

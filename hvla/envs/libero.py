@@ -34,6 +34,9 @@ LIBERO_CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 #: No-op steps after setting an init state (OpenVLA's LIBERO evaluation protocol).
 SETTLE_STEPS = 10
 _SETTLE_ACTION = np.r_[np.zeros(ACTION_DIM - 1), -1.0]
+#: Where the fingers close on LIBERO's bowls (m below the rim, inside its radius): their collision
+#: walls are 2 mm thin, less than the closed fingers' gap, so the fingers hold them lower, across the slope.
+BOWL_GRASP = {"grasp_depth": 0.022, "grasp_inset": 0.014}
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,7 @@ class LiberoSim:
         self._env.reset()  # a hard reset rebuilds the model: everything below is re-applied
         self._env.set_init_state(self._init_states[task_id][init_state_id])
         if self.grasp is None and self.target_body is not None:
-            self.grasp = GraspGeometry.measure(self.model, self.data, self.target_body, self.plate_body)
+            self.grasp = GraspGeometry.measure(self.model, self.data, self.target_body, self.plate_body, **BOWL_GRASP)
         if self.config.fast_render:
             self._speed_up_rendering()
         self._range_centres = self.data.qpos[self._joints].copy()

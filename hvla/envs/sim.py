@@ -123,26 +123,35 @@ def physics_ok(data: mujoco.MjData) -> bool:
 
 @dataclass(frozen=True)
 class GraspGeometry:
-    """What the scripted expert needs to know of the objects: bowl rim radius and height, plate top (m)."""
+    """What the scripted expert needs to know of the objects (m): bowl rim radius and height, plate top, and
+    where on the wall the fingers close (``grasp_depth`` below the rim, ``grasp_inset`` inside its radius)."""
 
     bowl_rim_radius: float
     bowl_height: float
     plate_height: float
+    grasp_depth: float = 0.012
+    grasp_inset: float = 0.004
 
     @classmethod
-    def measure(cls, model: mujoco.MjModel, data: mujoco.MjData, bowl_body: int, plate_body: int) -> "GraspGeometry":
-        """From the collision geoms' bounding boxes, relative to each body's origin (objects upright)."""
+    def measure(
+        cls, model: mujoco.MjModel, data: mujoco.MjData, bowl_body: int, plate_body: int, **grasp: float
+    ) -> "GraspGeometry":
+        """From the collision geoms' bounding boxes, in each body's own frame (so a tilted bowl measures as an upright one)."""
 
         def extent(body: int) -> tuple[np.ndarray, np.ndarray]:
-            geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_contype[g]]
-            centres = [data.geom_xpos[g] + data.geom_xmat[g].reshape(3, 3) @ model.geom_aabb[g, :3] for g in geoms]
-            halves = [np.abs(data.geom_xmat[g].reshape(3, 3)) @ model.geom_aabb[g, 3:] for g in geoms]
-            low = np.min([c - h for c, h in zip(centres, halves, strict=True)], axis=0) - data.xpos[body]
-            high = np.max([c + h for c, h in zip(centres, halves, strict=True)], axis=0) - data.xpos[body]
-            return low, high
+            signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+            body_mat = data.xmat[body].reshape(3, 3)
+            corners = []
+            for g in range(model.ngeom):
+                if model.geom_bodyid[g] == body and model.geom_contype[g]:
+                    local = model.geom_aabb[g, :3] + signs * model.geom_aabb[g, 3:]
+                    world = data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
+                    corners.append((world - data.xpos[body]) @ body_mat)
+            corners = np.concatenate(corners)
+            return corners.min(axis=0), corners.max(axis=0)
 
         (bowl_low, bowl_high), (_, plate_high) = extent(bowl_body), extent(plate_body)
-        return cls(float(np.mean(bowl_high[:2] - bowl_low[:2]) / 2), float(bowl_high[2]), float(plate_high[2]))
+        return cls(float(np.mean(bowl_high[:2] - bowl_low[:2]) / 2), float(bowl_high[2]), float(plate_high[2]), **grasp)
 
 
 def make_gl_context(width: int, height: int) -> "mujoco.GLContext":
