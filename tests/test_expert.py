@@ -173,3 +173,41 @@ def test_while_carrying_the_expert_aims_the_bowl_not_the_hand():
         expert.follow([dataclasses.replace(here, carrying=True)], bowl_offset - [offset_error, 0, 0])
         action = expert.act()
         assert action[0] * POSITION_SCALE / expert.config.position_gain == pytest.approx(-expected, abs=1e-9)
+
+
+def solves_with_the_bowl_moved(shift: np.ndarray, config: ExpertConfig) -> bool:
+    """Task 0 with the bowl moved by ``shift`` (m) after the plan was made, before the first action."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 0, np.ones(7))
+    expert = ScriptedExpert(sim, config)
+    expert.reset()
+    address = sim.model.jnt_qposadr[sim.model.body_jntadr[sim.target_body]]
+    sim.data.qpos[address : address + 3] += shift
+    mujoco.mj_forward(sim.model, sim.data)
+    for _ in range(220):
+        if not sim.step(expert.act()) or sim.success():
+            break
+    return sim.success()
+
+
+def test_the_expert_plans_again_for_a_bowl_that_moved_on_its_own():
+    """3 cm away from the side the fingers come from: the first plan misses the rim, the second one grasps it."""
+    away = np.array([0.0, 0.03, 0.0])
+    assert solves_with_the_bowl_moved(away, ExpertConfig())
+    assert not solves_with_the_bowl_moved(away, ExpertConfig(replan_after_bowl_moves=None))
+
+
+def test_the_expert_does_not_plan_for_a_bowl_in_flight():
+    """Task 1's init state 0 pops its bowl 3 cm off the table in the first steps, and it lands back where it was:
+    planned for while in the air, the grasp would close above the rim."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(1, 0, np.ones(7))
+    expert = ScriptedExpert(sim)
+    expert.reset()
+    heights = []
+    for _ in range(220):
+        if not sim.step(expert.act()) or sim.success():
+            break
+        heights.append(sim.data.xpos[sim.target_body][2])
+    assert max(heights[:15]) > 0.02  # the hop this test is about
+    assert sim.success()

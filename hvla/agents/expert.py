@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
-from hvla.agents.planner import GraspCandidate, Plan, Waypoint, WaypointPlanner, rotation_error
+from hvla.agents.planner import GRIPPER_CLOSE, GraspCandidate, Plan, Waypoint, WaypointPlanner, rotation_error
 from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, Simulation
 from hvla.health import NUM_JOINTS
@@ -67,10 +67,14 @@ class ExpertConfig:
     #: in the hand and nothing shifts.
     slip_deadband: float = 0.01
     slip_limit: float = 0.05
-    #: Plan again above the bowl if it has moved more than this (m) since the plan was made without
+    #: Plan again (once) if the bowl has moved more than this (m) since the plan was made without
     #: the arm touching it: a bowl resting unsteadily (LIBERO's on the ramekin) is still settling
-    #: when the episode starts. None never does.
+    #: when the episode starts. None never does. The check runs from the arrival above the grasp
+    #: until the fingers close, and only on a bowl at rest (its fastest point slower than
+    #: ``bowl_rest_speed``, m/s): a bowl still moving (one that hops off the table as the episode
+    #: starts) would be planned for where it will not stay.
     replan_after_bowl_moves: float | None = 0.005
+    bowl_rest_speed: float = 0.02
 
 
 def expert_version(config: ExpertConfig | None = None) -> str:
@@ -100,7 +104,8 @@ class ScriptedExpert:
         self._rotation_gain = self.config.rotation_gain
         self._bowl_offset = np.zeros(3)
         self._planned_bowl = np.zeros(3)
-        self._replanned = False
+        self._grasp_index = 0
+        self._may_replan = False
         self._bowl_touched = False
 
     @property
@@ -118,18 +123,22 @@ class ScriptedExpert:
         health = self.sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         joints = list(self.config.rotation_gain_joints)
         self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
-        self._replanned = self._bowl_touched = False
+        self._may_replan = False  # a rehearsal inside the planning follows its plan as planned
         self._replan()
+        self._may_replan = self.config.replan_after_bowl_moves is not None
 
     def _replan(self) -> None:
-        self._planned_bowl = self.sim.data.xpos[self.sim.target_body].copy()
         self._plan = self.planner.plan(rehearsal=self)
         self.follow(self._plan.waypoints, self._plan.bowl_offset)
 
     def follow(self, waypoints: list[Waypoint], bowl_offset: np.ndarray) -> None:
-        """Start acting towards the first of ``waypoints``, planned with the grasped bowl's origin at ``bowl_offset`` from the TCP."""
+        """Start acting towards the first of ``waypoints``, planned from the bowl as it is now, with the grasped bowl's
+        origin at ``bowl_offset`` from the TCP."""
         self._waypoints, self._bowl_offset = waypoints, bowl_offset
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
+        self._planned_bowl = self.sim.data.xpos[self.sim.target_body].copy()
+        self._grasp_index = next((i for i, w in enumerate(waypoints) if w.gripper == GRIPPER_CLOSE), len(waypoints))
+        self._bowl_touched = False
 
     @property
     def done(self) -> bool:
@@ -155,8 +164,13 @@ class ScriptedExpert:
 
     def _advance(self, distance: float, waypoint: Waypoint) -> None:
         self._steps_here += 1
-        if self._index == 0 and not self._bowl_touched:
+        approaching = self._index < self._grasp_index
+        if approaching and not self._bowl_touched:
             self._bowl_touched = self.planner.arm_touches_bowl()
+        if approaching and self._index >= 1 and self._bowl_moved():
+            self._may_replan = False
+            self._replan()
+            return
         self._distances.append(distance)
         arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps or self._stalled()
         if arrived:
@@ -164,16 +178,15 @@ class ScriptedExpert:
         if arrived and self._held > waypoint.hold_steps:
             self._index += 1
             self._steps_here, self._held, self._distances = 0, 0, []
-            if self._index == 1 and self._bowl_moved():
-                self._replanned = True
-                self._replan()
 
     def _bowl_moved(self) -> bool:
-        """Whether the bowl has moved on its own since the episode's plan, which is then made again (once)."""
-        threshold = self.config.replan_after_bowl_moves
-        if threshold is None or self._replanned or self._bowl_touched:
+        """Whether the bowl has moved on its own since the plan and come to rest, so the episode's plan is made again."""
+        if not self._may_replan or self._bowl_touched:
             return False
-        return bool(np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl) > threshold)
+        moved = (
+            np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl) > self.config.replan_after_bowl_moves
+        )
+        return bool(moved and self.planner.bowl_speed() < self.config.bowl_rest_speed)
 
     def _slip(self) -> np.ndarray:
         """How far (xy) the bowl sits off its planned place in the hand, less the dead band; zero when it is not in the hand."""

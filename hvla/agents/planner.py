@@ -138,6 +138,13 @@ class WaypointPlanner:
         bodies = self.sim.model.geom_bodyid[data.contact.geom[: data.ncon]]
         return bool(((bodies == self.sim.target_body) & self._arm_bodies[bodies[:, ::-1]]).any())
 
+    def bowl_speed(self) -> float:
+        """How fast the target bowl's fastest point moves now (m/s): its origin's speed plus its spin times its rim radius."""
+        model, bowl = self.sim.model, self.sim.target_body
+        dof = model.jnt_dofadr[model.body_jntadr[bowl]]
+        velocity = self.sim.data.qvel[dof : dof + 6]  # a free joint: linear, then angular
+        return float(np.linalg.norm(velocity[:3]) + np.linalg.norm(velocity[3:]) * self.sim.grasp.bowl_rim_radius)
+
     def candidates(self) -> list[GraspCandidate]:
         """Every candidate plan, in preference order (the first is the nominal one)."""
         c = self.config
