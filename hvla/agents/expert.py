@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
-from hvla.agents.planner import GraspCandidate, Plan, Waypoint, WaypointPlanner, rotation_error
+from hvla.agents.planner import GRIPPER_CLOSE, GraspCandidate, Plan, Waypoint, WaypointPlanner, rotation_error
 from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, Simulation
 from hvla.health import NUM_JOINTS
@@ -60,6 +60,21 @@ class ExpertConfig:
     #: and without the rehearsal the expert switches to a turned grasp from another side that a
     #: policy sees in a few demonstrations only (``docs/data.md``).
     rehearse_preferred_plan: bool = True
+    #: While carrying, the expert aims the bowl rather than the hand: when the bowl sits more than
+    #: ``slip_deadband`` (m, in xy) off where the plan put it in the hand, the carry and release
+    #: targets shift by the excess, so a bowl that slid in the grasp still lands on the plate's
+    #: centre (LIBERO's On wants it within 3 cm). Farther off than ``slip_limit``, the bowl is not
+    #: in the hand and nothing shifts.
+    slip_deadband: float = 0.01
+    slip_limit: float = 0.05
+    #: Plan again (once) if the bowl has moved more than this (m) since the plan was made without
+    #: the arm touching it: a bowl resting unsteadily (LIBERO's on the ramekin) is still settling
+    #: when the episode starts. None never does. The check runs from the arrival above the grasp
+    #: until the fingers close, and only on a bowl at rest (its fastest point slower than
+    #: ``bowl_rest_speed``, m/s): a bowl still moving (one that hops off the table as the episode
+    #: starts) would be planned for where it will not stay.
+    replan_after_bowl_moves: float | None = 0.005
+    bowl_rest_speed: float = 0.02
 
 
 def expert_version(config: ExpertConfig | None = None) -> str:
@@ -87,6 +102,11 @@ class ScriptedExpert:
         self._held = 0
         self._distances: list[float] = []
         self._rotation_gain = self.config.rotation_gain
+        self._bowl_offset = np.zeros(3)
+        self._planned_bowl = np.zeros(3)
+        self._grasp_index = 0
+        self._may_replan = False
+        self._bowl_touched = False
 
     @property
     def plan(self) -> GraspCandidate | None:
@@ -103,13 +123,22 @@ class ScriptedExpert:
         health = self.sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         joints = list(self.config.rotation_gain_joints)
         self._rotation_gain = self.config.rotation_gain * (float(health[joints].min()) if joints else 1.0)
-        self._plan = self.planner.plan(rehearsal=self)
-        self.follow(self._plan.waypoints)
+        self._may_replan = False  # a rehearsal inside the planning follows its plan as planned
+        self._replan()
+        self._may_replan = self.config.replan_after_bowl_moves is not None
 
-    def follow(self, waypoints: list[Waypoint]) -> None:
-        """Start acting towards the first of ``waypoints``."""
-        self._waypoints = waypoints
+    def _replan(self) -> None:
+        self._plan = self.planner.plan(rehearsal=self)
+        self.follow(self._plan.waypoints, self._plan.bowl_offset)
+
+    def follow(self, waypoints: list[Waypoint], bowl_offset: np.ndarray) -> None:
+        """Start acting towards the first of ``waypoints``, planned from the bowl as it is now, with the grasped bowl's
+        origin at ``bowl_offset`` from the TCP."""
+        self._waypoints, self._bowl_offset = waypoints, bowl_offset
         self._index, self._steps_here, self._held, self._distances = 0, 0, 0, []
+        self._planned_bowl = self.sim.data.xpos[self.sim.target_body].copy()
+        self._grasp_index = next((i for i, w in enumerate(waypoints) if w.gripper == GRIPPER_CLOSE), len(waypoints))
+        self._bowl_touched = False
 
     @property
     def done(self) -> bool:
@@ -122,7 +151,8 @@ class ScriptedExpert:
             waypoint = self._waypoints[-1]
         else:
             waypoint = self._waypoints[self._index]
-        error = waypoint.position - data.site_xpos[site]
+        target = waypoint.position - self._slip() if waypoint.carrying else waypoint.position
+        error = target - data.site_xpos[site]
         action = np.zeros(7)
         action[:3] = np.clip(self.config.position_gain * error / POSITION_SCALE, -1, 1)
         rotation = rotation_error(waypoint.rotation, data.site_xmat[site].reshape(3, 3))
@@ -134,6 +164,13 @@ class ScriptedExpert:
 
     def _advance(self, distance: float, waypoint: Waypoint) -> None:
         self._steps_here += 1
+        approaching = self._index < self._grasp_index
+        if approaching and not self._bowl_touched:
+            self._bowl_touched = self.planner.arm_touches_bowl()
+        if approaching and self._index >= 1 and self._bowl_moved():
+            self._may_replan = False
+            self._replan()
+            return
         self._distances.append(distance)
         arrived = distance < waypoint.tolerance or self._steps_here >= waypoint.max_steps or self._stalled()
         if arrived:
@@ -141,6 +178,24 @@ class ScriptedExpert:
         if arrived and self._held > waypoint.hold_steps:
             self._index += 1
             self._steps_here, self._held, self._distances = 0, 0, []
+
+    def _bowl_moved(self) -> bool:
+        """Whether the bowl has moved on its own since the plan and come to rest, so the episode's plan is made again."""
+        if not self._may_replan or self._bowl_touched:
+            return False
+        moved = (
+            np.linalg.norm(self.sim.data.xpos[self.sim.target_body] - self._planned_bowl) > self.config.replan_after_bowl_moves
+        )
+        return bool(moved and self.planner.bowl_speed() < self.config.bowl_rest_speed)
+
+    def _slip(self) -> np.ndarray:
+        """How far (xy) the bowl sits off its planned place in the hand, less the dead band; zero when it is not in the hand."""
+        slip = self.sim.data.xpos[self.sim.target_body] - self.sim.data.site_xpos[self.sim.tcp_site] - self._bowl_offset
+        slip[2] = 0.0
+        size = float(np.linalg.norm(slip))
+        if size <= self.config.slip_deadband or size > self.config.slip_limit:
+            return np.zeros(3)
+        return slip * (1.0 - self.config.slip_deadband / size)
 
     def _stalled(self) -> bool:
         window = self.config.stall_window
