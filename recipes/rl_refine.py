@@ -4,6 +4,7 @@
     python recipes/rl_refine.py --refine.advantage gae --refine.shaping_coef 1.0   # PPO + GAE, dense shaping
     python recipes/rl_refine.py --algorithm residual_ppo         # a per-step residual on the frozen policy (ResidualPPOConfig)
     python recipes/rl_refine.py --algorithm residual_ppo --residual.gate_healthy true   # the healthy arm keeps BC exactly
+    python recipes/rl_refine.py --algorithm residual_sac         # the residual off-policy, expert prior data (ResidualSACConfig)
     python recipes/rl_refine.py --config_path recipes/configs/rl_refine/tiny.yaml --eval.episodes_per_cell 0   # a smoke test
     python recipes/rl_refine.py --checkpoint CKPT --output outputs/rl_x --refine.num_envs 8
     python recipes/rl_refine.py --help                           # every setting (hvla/configs/rl_refine.py)
@@ -14,7 +15,8 @@ It (1) takes the health-conditioned checkpoint (``--checkpoint``, default the fi
 draws a task, a training init state (0..29) and a health vector (one or two joints, weakness
 uniform in [0.2, 0.95], 10% healthy). ``residual_ppo`` keeps the policy frozen and
 trains a per-step residual on batched arms with GAE and an asymmetric critic (``--residual.*``,
-``hvla.trainers.residual``); ``chunk_ppo`` (default) makes one decision per 8-step chunk, with GRPO-style
+``hvla.trainers.residual``); ``residual_sac`` trains that residual with SAC, half of every batch
+from the scripted expert's transitions (RLPD, ``--sac.*``, ``hvla.trainers.residual_sac``); ``chunk_ppo`` (default) makes one decision per 8-step chunk, with GRPO-style
 group advantages (``--refine.advantage group``) or GAE with a value head (``gae``), and updates the
 Health Projector, the action queries and the RL heads (``--refine.*``, ``hvla.trainers.rl``). Both
 resume from ``<output>/latest``. (4) It evaluates the refined policy on the same grid, prints both
@@ -45,6 +47,7 @@ from hvla.evaluation import (
 from hvla.keys import CHUNK_SIZE
 from hvla.modules import HealthConditionedVLA
 from hvla.trainers.residual import train_residual
+from hvla.trainers.residual_sac import train_residual_sac
 from hvla.trainers.rl import RefineConfig, refine
 
 
@@ -85,7 +88,8 @@ def print_projection(history: list[dict[str, float]], run: RefineConfig, target:
 
 
 def training_summary(history: list[dict[str, float]]) -> str:
-    """The exploring policy's success in each half of the run, the log-std at its ends and the median approximate KL."""
+    """The exploring policy's success in each half of the run, the log-std at its ends and the median approximate KL
+    (PPO) or the last entropy temperature (SAC)."""
     half = len(history) // 2
 
     def success(records: list[dict[str, float]]) -> float:
@@ -93,9 +97,11 @@ def training_summary(history: list[dict[str, float]]) -> str:
         return 100 * sum(r["success_rate"] * r["episodes"] for r in records) / max(1, sum(r["episodes"] for r in records))
 
     kl = pd.Series([r["kl_approx"] for r in history if "kl_approx" in r], dtype=float)
+    alpha = [r["alpha"] for r in history if "alpha" in r]
+    update = f"median approximate KL {kl.median():.3f}" if alpha == [] else f"entropy temperature {alpha[-1]:.4f}"
     return (
         f"training success {success(history[:half]):.1f}% (first half) -> {success(history[half:]):.1f}% (second half); "
-        f"log-std {history[0]['log_std']:.2f} -> {history[-1]['log_std']:.2f}; median approximate KL {kl.median():.3f}"
+        f"log-std {history[0]['log_std']:.2f} -> {history[-1]['log_std']:.2f}; {update}"
     )
 
 
@@ -107,8 +113,11 @@ def main(config: RLRefineConfig) -> None:
     if config.eval.enabled:
         evaluate_models([bc], config)
 
-    if config.algorithm == "residual_ppo":
-        result = train_residual(policy, config.residual, config.output, logger_type=config.logger)
+    if config.algorithm in ("residual_ppo", "residual_sac"):
+        train, settings = (
+            (train_residual, config.residual) if config.algorithm == "residual_ppo" else (train_residual_sac, config.sac)
+        )
+        result = train(policy, settings, config.output, logger_type=config.logger)
         refined: Agent = ResidualAgent(bc, result.residual_dir, "rl")
         print(f"trained the residual {result.iterations} iterations; residual in {result.residual_dir}")
     else:
@@ -131,13 +140,15 @@ def main(config: RLRefineConfig) -> None:
         (config.output / "decision.json").write_text(
             json.dumps({"kept": kept.name, "reason": decision.reason, "policy": kept.identity()}, indent=2, default=str)
         )
-        print(f"{'keep' if decision.keep else 'discard'} the refined policy: {decision.reason} ({config.output / 'decision.json'})")
+        print(
+            f"{'keep' if decision.keep else 'discard'} the refined policy: {decision.reason} ({config.output / 'decision.json'})"
+        )
     if config.algorithm == "chunk_ppo":
         print_projection(result.history, config.refine, config.projection_target())
     else:
         steps, seconds = sum(r["env_steps"] for r in result.history), sum(r["collect_s"] for r in result.history)
         print(
-            f"collected {steps} env steps at {steps / seconds:.0f} env steps/s ({config.residual.num_envs} arms, chunk policy included)"
+            f"collected {steps} env steps at {steps / seconds:.0f} env steps/s ({settings.num_envs} arms, chunk policy included)"
         )
 
 

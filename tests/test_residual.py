@@ -43,7 +43,8 @@ def _perturbed(actor: ResidualActor) -> ResidualActor:
     return actor
 
 
-def test_zero_initialised_residual_acts_exactly_as_the_chunk_policy():
+@pytest.mark.parametrize("tanh", [False, True], ids=["ppo_actor", "sac_actor"])
+def test_zero_initialised_residual_acts_exactly_as_the_chunk_policy(tanh):
     policy = _policy()
     actions = {}
     for name in ("bc", "residual"):
@@ -53,7 +54,7 @@ def test_zero_initialised_residual_acts_exactly_as_the_chunk_policy():
         env.set_seed(0)
         chunks = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY if name == "residual" else ACTION_KEY, step_key=CHUNK_STEP_KEY)
         acting = (
-            make_residual_policy(chunks, ResidualActor(ResidualSpec(hidden_dim=16)), explore=False)
+            make_residual_policy(chunks, ResidualActor(ResidualSpec(hidden_dim=16, tanh=tanh)), explore=False)
             if name == "residual"
             else chunks
         )

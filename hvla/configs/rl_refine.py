@@ -9,10 +9,12 @@ from hvla.configs import EvalConfig, require
 from hvla.health import NUM_JOINTS
 from hvla.modules import PAPER_TRAINABLE_GROUPS
 from hvla.trainers.residual import ResidualPPOConfig
+from hvla.trainers.residual_sac import ResidualSACConfig
 from hvla.trainers.rl import RefineConfig
 
-#: ``--algorithm``: a per-step residual on the frozen policy (PPO), or chunk-level PPO / GRPO on the policy itself.
-ALGORITHMS = ("residual_ppo", "chunk_ppo")
+#: ``--algorithm``: a per-step residual on the frozen policy (PPO, or SAC with expert prior data), or chunk-level
+#: PPO / GRPO on the policy itself.
+ALGORITHMS = ("residual_ppo", "residual_sac", "chunk_ppo")
 
 #: The shipped health-conditioned model: ``recipes/bc_finetune.py`` on its defaults (docs/results.md).
 BC_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "health_residual_dagger"
@@ -30,15 +32,17 @@ class RefineEvalConfig(EvalConfig):
 
 @dataclass
 class RLRefineConfig:
-    """Refine a health-conditioned BC policy on-policy under random health vectors: a per-step residual (PPO),
-    or the chunk-level baseline (PPO or GRPO-style)."""
+    """Refine a health-conditioned BC policy under random health vectors: a per-step residual (PPO, or SAC with
+    expert prior data), or the chunk-level baseline (PPO or GRPO-style)."""
 
     # The health-conditioned BC checkpoint (made by `python recipes/bc_finetune.py`).
     checkpoint: Path = BC_CHECKPOINT
-    # chunk_ppo (chunk-level PPO / GRPO on the policy, --refine.*) or residual_ppo (a per-step residual on the frozen
-    # policy, --residual.*); the default is the one measured not to lose to its BC start (docs/rl.md).
+    # chunk_ppo (chunk-level PPO / GRPO on the policy, --refine.*), residual_ppo (a per-step residual on the frozen
+    # policy, --residual.*) or residual_sac (that residual off-policy with expert prior data, --sac.*); the default is
+    # the one measured not to lose to its BC start (docs/rl.md).
     algorithm: str = "chunk_ppo"
     residual: ResidualPPOConfig = field(default_factory=ResidualPPOConfig)
+    sac: ResidualSACConfig = field(default_factory=ResidualSACConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     # Policy parameter groups that train (the RL heads always do).
     trainable: tuple[str, ...] = PAPER_TRAINABLE_GROUPS

@@ -10,12 +10,15 @@ health, that base action and the step index) and adds a bounded correction::
 
 ``scale`` (default 0.3, in the env's [-1, 1] action units per dimension) bounds how far the
 residual can move an action; ``gate`` is 1, or with ``gate_healthy`` 0 for a fully healthy arm
-(then the healthy arm acts exactly as the BC policy). The last layer of ``loc`` starts at zero,
-so the deterministic residual policy (u = loc) is the BC policy exactly until training moves it.
+(then the healthy arm acts exactly as the BC policy). With ``tanh`` (the off-policy residual, SAC)
+u is a tanh-squashed Gaussian, ``u = tanh(loc + std * eps)``, bounded without clipping. The last
+layer of ``loc`` starts at zero, so the deterministic residual policy (u = loc, or tanh(loc)) is
+the BC policy exactly until training moves it.
 
 - :class:`ResidualActor` / :func:`make_residual_actor`: the actor (``ClipPPOLoss``'s, reading
   the stored inputs) over ``RESIDUAL_SAMPLE_KEY``.
-- :class:`ResidualCritic`: V(proprioception, health, privileged state, task), an asymmetric critic.
+- :class:`ResidualCritic`: V(proprioception, health, privileged state, task), an asymmetric critic (PPO).
+- :class:`ResidualQCritic` / :func:`make_residual_qvalue`: Q(the actor's inputs, privileged state, task, u), SAC's.
 - :func:`make_residual_policy`: chunk policy -> residual -> executed ``"action"`` (sampling or
   deterministic), the collector's and the evaluation's per-step policy.
 - :func:`save_residual` / :func:`load_residual`: a residual directory (config JSON + safetensors).
@@ -36,7 +39,7 @@ from tensordict.nn import (
     TensorDictSequential,
 )
 from torch import nn
-from torchrl.modules import IndependentNormal
+from torchrl.modules import IndependentNormal, TanhNormal
 
 from hvla.envs.refine import PRIVILEGED_STATE_DIM, PRIVILEGED_STATE_KEY
 from hvla.envs.tasks import NUM_TASKS
@@ -52,6 +55,7 @@ RESIDUAL_SCALE_KEY = ("residual", "scale")
 RESIDUAL_SAMPLE_KEY = ("residual", "sample")
 RESIDUAL_LOG_PROB_KEY = ("residual", "sample_log_prob")
 RESIDUAL_VALUE_KEY = "state_value"
+RESIDUAL_QVALUE_KEY = "state_action_value"
 #: What the actor reads (the critic reads these too, then the privileged state and the task).
 RESIDUAL_INPUT_KEYS = [STATE_KEY, JOINT_POS_KEY, JOINT_VEL_KEY, HEALTH_KEY, BASE_ACTION_KEY, CHUNK_STEP_KEY]
 RESIDUAL_CONFIG_FILE = "residual.json"
@@ -72,6 +76,8 @@ class ResidualSpec:
     init_std: float = 0.3
     # The chunk policy's chunk length (the size of the step index's one-hot).
     chunk_size: int = CHUNK_SIZE
+    # u is a tanh-squashed Gaussian (SAC's bounded actions) instead of a Gaussian clipped to [-1, 1] (PPO's).
+    tanh: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.scale <= 2:
@@ -126,6 +132,18 @@ class ResidualActor(nn.Module):
         return loc, self.log_std.exp().expand_as(loc)
 
 
+class DeterministicResidual(nn.Module):
+    """(actor inputs) -> the deterministic u: loc, or tanh(loc) for a tanh-squashed actor (what evaluation executes)."""
+
+    def __init__(self, actor: ResidualActor) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        loc, _ = self.actor(*inputs)
+        return loc.tanh() if self.actor.spec.tanh else loc
+
+
 class ResidualCritic(nn.Module):
     """V(eef state, joints, health, privileged state, task one-hot): an asymmetric critic (training only).
 
@@ -143,6 +161,30 @@ class ResidualCritic(nn.Module):
 
 
 CRITIC_INPUT_KEYS = [STATE_KEY, JOINT_POS_KEY, JOINT_VEL_KEY, HEALTH_KEY, PRIVILEGED_STATE_KEY, "task_id"]
+QVALUE_INPUT_KEYS = [*RESIDUAL_INPUT_KEYS, PRIVILEGED_STATE_KEY, "task_id", RESIDUAL_SAMPLE_KEY]
+
+
+class ResidualQCritic(nn.Module):
+    """Q(actor inputs, privileged state, task one-hot, u): SAC's asymmetric critic, LayerNorm MLP (training only).
+
+    Unlike :class:`ResidualCritic` it reads the base action and step index: with the residual u
+    they make the executed action, which Q must score.
+    """
+
+    def __init__(self, hidden_dim: int = 256, chunk_size: int = CHUNK_SIZE) -> None:
+        super().__init__()
+        self.chunk_size = chunk_size
+        self.mlp = _mlp(RESIDUAL_INPUT_DIM + chunk_size + PRIVILEGED_STATE_DIM + NUM_TASKS + ACTION_DIM, hidden_dim, 1)
+
+    def forward(self, state, joint_pos, joint_vel, health, base_action, chunk_step, privileged, task_id, sample) -> torch.Tensor:
+        features = residual_features(state, joint_pos, joint_vel, health, base_action, chunk_step, self.chunk_size)
+        task = nn.functional.one_hot(task_id.long(), NUM_TASKS).to(state.dtype)
+        return self.mlp(torch.cat([features, privileged, task, sample], dim=-1))
+
+
+def make_residual_qvalue(critic: ResidualQCritic) -> TensorDictModule:
+    """``critic`` reading ``QVALUE_INPUT_KEYS`` into ``RESIDUAL_QVALUE_KEY`` (``SACLoss``'s qvalue network)."""
+    return TensorDictModule(critic, in_keys=QVALUE_INPUT_KEYS, out_keys=[RESIDUAL_QVALUE_KEY])
 
 
 class ApplyResidual(nn.Module):
@@ -160,15 +202,21 @@ class ApplyResidual(nn.Module):
 
 
 def make_residual_actor(actor: ResidualActor) -> ProbabilisticTensorDictSequential:
-    """``actor`` -> ``IndependentNormal`` sample at ``RESIDUAL_SAMPLE_KEY`` with its log-prob (``ClipPPOLoss``'s actor)."""
+    """``actor`` -> a sample u at ``RESIDUAL_SAMPLE_KEY`` with its log-prob: ``IndependentNormal`` (``ClipPPOLoss``'s
+    actor), or with ``spec.tanh`` a ``TanhNormal`` on [-1, 1] (``SACLoss``'s)."""
+    distribution = (
+        {"distribution_class": TanhNormal, "distribution_kwargs": {"low": -1.0, "high": 1.0}}
+        if actor.spec.tanh
+        else {"distribution_class": IndependentNormal}
+    )
     return ProbabilisticTensorDictSequential(
         TensorDictModule(actor, in_keys=RESIDUAL_INPUT_KEYS, out_keys=[RESIDUAL_LOC_KEY, RESIDUAL_SCALE_KEY]),
         ProbabilisticTensorDictModule(
             in_keys={"loc": RESIDUAL_LOC_KEY, "scale": RESIDUAL_SCALE_KEY},
             out_keys=[RESIDUAL_SAMPLE_KEY],
-            distribution_class=IndependentNormal,
             return_log_prob=True,
             log_prob_key=RESIDUAL_LOG_PROB_KEY,
+            **distribution,
         ),
     )
 
@@ -177,12 +225,13 @@ def make_residual_policy(chunk_policy: TensorDictModuleBase, actor: ResidualActo
     """The per-step policy: ``chunk_policy`` (a ``ChunkedPolicy`` writing ``BASE_ACTION_KEY`` and ``CHUNK_STEP_KEY``),
     then the residual, then the executed ``"action"``.
 
-    ``explore`` samples u (and records its log-prob, for PPO); otherwise u = loc, the deterministic policy.
+    ``explore`` samples u (and records its log-prob, for PPO); otherwise u is the deterministic one
+    (:class:`DeterministicResidual`).
     """
     residual = (
         make_residual_actor(actor)
         if explore
-        else TensorDictModule(actor, in_keys=RESIDUAL_INPUT_KEYS, out_keys=[RESIDUAL_SAMPLE_KEY, RESIDUAL_SCALE_KEY])
+        else TensorDictModule(DeterministicResidual(actor), in_keys=RESIDUAL_INPUT_KEYS, out_keys=[RESIDUAL_SAMPLE_KEY])
     )
     apply = TensorDictModule(
         ApplyResidual(actor.spec), in_keys=[BASE_ACTION_KEY, RESIDUAL_SAMPLE_KEY, HEALTH_KEY], out_keys=[ACTION_KEY]

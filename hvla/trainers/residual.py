@@ -20,12 +20,16 @@ residual, :func:`~hvla.modules.residual.load_residual`), ``logs/``, ``learning_c
 import dataclasses
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar, Self
 
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import ValueOperator
 from torchrl.objectives import ClipPPOLoss
@@ -36,6 +40,7 @@ from tqdm import tqdm
 from hvla.envs.health_transforms import HealthDistribution
 from hvla.envs.refine import make_residual_env
 from hvla.evaluation.plots import plot_learning_curve, plot_success_curve
+from hvla.health import NUM_JOINTS
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
 from hvla.modules.residual import (
     BASE_ACTION_KEY,
@@ -58,31 +63,22 @@ ACTOR_FILE, CRITIC_FILE = "residual_actor.safetensors", "residual_critic.safeten
 
 
 @dataclass
-class ResidualPPOConfig:
-    """Settings of :func:`train_residual`. Defaults are the CPU run; ``tiny()`` is a smoke test."""
+class ResidualConfig:
+    """What every residual algorithm shares: the batched arms, the health they train under, the residual, the critic's
+    size, the discount and the checkpoints (``ResidualPPOConfig`` and ``ResidualSACConfig`` add their own)."""
 
-    # PPO iterations (one batch of num_envs x steps_per_env transitions, then ppo_epochs passes).
+    # Iterations (one batch of num_envs x steps_per_env transitions each, then the algorithm's updates).
     iterations: int = 300
     # Arms simulated in one batched env.
     num_envs: int = 16
     # Steps each arm takes per iteration (episodes continue across iterations).
     steps_per_env: int = 64
-    # Passes over each batch.
-    ppo_epochs: int = 4
-    # Transitions per PPO minibatch.
-    minibatch_size: int = 256
     # Learning rate of the residual actor.
     lr: float = 3e-4
     # Learning rate of the critic.
     critic_lr: float = 1e-3
     # Discount per env step.
     gamma: float = 0.99
-    # GAE's lambda.
-    lmbda: float = 0.95
-    # PPO's ratio clip.
-    clip_epsilon: float = 0.2
-    # Entropy bonus coefficient.
-    entropy_coeff: float = 0.0
     # Gradient-norm clip (null: none).
     grad_clip: float | None = 1.0
     # Coefficient c of the potential-based shaping c (gamma phi(s') - phi(s)), phi = -|bowl - plate| (m).
@@ -95,7 +91,9 @@ class ResidualPPOConfig:
     init_std: float = 0.3
     # Hidden width of the critic.
     critic_hidden_dim: int = 256
-    # Health per episode: the numbers of degraded joints drawn from (uniformly), ...
+    # Health per episode: the joints that may degrade, ...
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS))
+    # ... the numbers of degraded joints drawn from (uniformly), ...
     num_degraded: tuple[int, ...] = (1, 2)
     # ... their weakness, uniform in this range, ...
     weakness: tuple[float, float] = (0.2, 0.95)
@@ -111,46 +109,42 @@ class ResidualPPOConfig:
     # Publish a resumable checkpoint every this many iterations.
     checkpoint_every: int = 5
 
+    #: The flag group of this config in ``recipes/rl_refine.py`` (named in errors).
+    flag_group: ClassVar[str] = "residual"
+    #: What :meth:`tiny` sets beyond the shared smoke-test sizes (each algorithm's own small batches).
+    tiny_settings: ClassVar[dict[str, Any]] = {}
+
     def __post_init__(self) -> None:
-        for name in (
-            "iterations",
-            "num_envs",
-            "steps_per_env",
-            "ppo_epochs",
-            "minibatch_size",
-            "max_episode_steps",
-            "checkpoint_every",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--residual.{name} must be >= 1, got {getattr(self, name)}")
+        self.require_at_least_one("iterations", "num_envs", "steps_per_env", "max_episode_steps", "checkpoint_every")
         for name in ("lr", "critic_lr"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"--residual.{name} must be > 0, got {getattr(self, name)}")
-        if not (0 < self.gamma <= 1 and 0 <= self.lmbda <= 1 and self.clip_epsilon > 0):
-            raise ValueError(
-                f"--residual.gamma must lie in (0, 1], lmbda in [0, 1], clip_epsilon > 0; got {self.gamma}, "
-                f"{self.lmbda}, {self.clip_epsilon}"
-            )
+                raise ValueError(f"--{self.flag_group}.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"--{self.flag_group}.gamma must lie in (0, 1], got {self.gamma}")
         try:
             self.spec, self.health  # noqa: B018  (their own checks)
         except ValueError as err:
-            raise ValueError(f"--residual.*: {err}") from None
+            raise ValueError(f"--{self.flag_group}.*: {err}") from None
 
     @classmethod
-    def tiny(cls, **overrides) -> "ResidualPPOConfig":
-        """Two iterations of 2 arms x 16 steps: checks the pipeline in seconds."""
+    def tiny(cls, **overrides: Any) -> Self:
+        """Two iterations of 2 arms x 16 steps with small networks: checks the pipeline in seconds."""
         values = dict(
             iterations=2,
             num_envs=2,
             steps_per_env=16,
             max_episode_steps=24,
-            ppo_epochs=2,
-            minibatch_size=16,
             hidden_dim=32,
             critic_hidden_dim=32,
             checkpoint_every=1,
         )
-        return cls(**{**values, **overrides})
+        return cls(**{**values, **cls.tiny_settings, **overrides})
+
+    def require_at_least_one(self, *names: str) -> None:
+        """ValueError naming the flag of the first of ``names`` below 1."""
+        for name in names:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{self.flag_group}.{name} must be >= 1, got {getattr(self, name)}")
 
     @property
     def spec(self) -> ResidualSpec:
@@ -162,11 +156,47 @@ class ResidualPPOConfig:
         return HealthDistribution(
             healthy_probability=self.healthy_probability,
             num_degraded=tuple(self.num_degraded),
+            joints=tuple(self.joints),
             weakness=tuple(self.weakness),
             continuous=True,
             onset_probability=self.onset_probability,
             onset_steps=tuple(self.onset_steps),
         )
+
+    def make_env(self, policy: HealthConditionedVLA, iteration: int) -> TransformedEnv:
+        """The batched training env, its starts seeded by (seed, iteration) so a resumed run draws fresh ones."""
+        return make_residual_env(
+            self.num_envs,
+            self.health,
+            policy.config.backbone.image_size,
+            (self.seed, iteration),
+            max_episode_steps=self.max_episode_steps,
+            chunk_size=policy.config.head.chunk_size,
+        )
+
+
+@dataclass
+class ResidualPPOConfig(ResidualConfig):
+    """Settings of :func:`train_residual`. Defaults are the CPU run; ``tiny()`` is a smoke test."""
+
+    # Passes over each batch.
+    ppo_epochs: int = 4
+    # Transitions per PPO minibatch.
+    minibatch_size: int = 256
+    # GAE's lambda.
+    lmbda: float = 0.95
+    # PPO's ratio clip.
+    clip_epsilon: float = 0.2
+    # Entropy bonus coefficient.
+    entropy_coeff: float = 0.0
+
+    tiny_settings: ClassVar[dict[str, Any]] = {"ppo_epochs": 2, "minibatch_size": 16}
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.require_at_least_one("ppo_epochs", "minibatch_size")
+        if not (0 <= self.lmbda <= 1 and self.clip_epsilon > 0):
+            raise ValueError(f"--residual.lmbda must lie in [0, 1] and clip_epsilon > 0; got {self.lmbda}, {self.clip_epsilon}")
 
 
 @dataclass
@@ -176,14 +206,97 @@ class ResidualResult:
     history: list[dict[str, float]]
 
 
+@dataclass
+class ResidualAlgorithm:
+    """One algorithm's part of :func:`run_residual_training`: its actor, what it checkpoints, its update."""
+
+    #: Logger experiment and progress-bar name.
+    name: str
+    actor: ResidualActor
+    #: Saved as safetensors in every checkpoint (file name -> module) and loaded back on resume.
+    modules: dict[str, nn.Module]
+    #: One collected [num_envs, steps] batch -> the update's mean statistics.
+    update: Callable[[TensorDictBase], dict[str, float]]
+    #: The algorithm's trainer state beyond the modules (optimiser, buffers, ...), and how to load it back.
+    state: Callable[[], dict[str, Any]]
+    load_state: Callable[[dict[str, Any]], None]
+
+
+def run_residual_training(
+    policy: HealthConditionedVLA,
+    config: ResidualConfig,
+    output_dir: Path,
+    algorithm: ResidualAlgorithm,
+    make_collector: Callable[[int], Collector],
+    logger_type: str = "csv",
+) -> ResidualResult:
+    """The loop every residual algorithm shares: resume, collect a batch, update, log, checkpoint; then save the residual.
+
+    ``make_collector(iteration)`` builds the collector once the run knows where it resumes. A
+    resumed run restores the modules, the algorithm's state, the RNG and the history, and starts
+    fresh episodes (seeded by the iteration), so it is not bit-identical to an uninterrupted run.
+    """
+    history: list[dict[str, float]] = []
+    current = dataclasses.asdict(config)
+    defaults = dataclasses.asdict(type(config)())  # a setting added since a checkpoint was written had its default there
+    state = load_checkpoint(
+        output_dir,
+        policy,
+        algorithm.modules,
+        check=lambda s: check_same_settings(output_dir, {**defaults, **s["config"]}, current, ("iterations", "checkpoint_every")),
+    )
+    iteration = 0
+    if state is not None:
+        algorithm.load_state(state)
+        torch.set_rng_state(state["rng"])
+        history.extend(state["history"])
+        iteration = int(state["iteration"])
+        print(f"resuming {output_dir} from iteration {iteration}")
+    collector = make_collector(iteration)
+    logger = get_logger(logger_type, logger_name=str(output_dir / "logs"), experiment_name=algorithm.name)
+    progress = tqdm(total=config.iterations, initial=iteration, desc=algorithm.name.replace("_", " "), unit="iter")
+    batches = iter(collector)
+    started_run = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
+    try:
+        while iteration < config.iterations:
+            started = time.perf_counter()
+            batch = next(batches)
+            collected = time.perf_counter()
+            record = _episode_stats(batch)
+            record.update(algorithm.update(batch))
+            iteration += 1
+            now = time.perf_counter()
+            record.update(
+                iteration=iteration,
+                collect_s=collected - started,
+                update_s=now - collected,
+                wall_s=now - started_run,
+                log_std=float(algorithm.actor.log_std.detach().mean()),
+            )
+            record["env_steps_per_s"] = record["env_steps"] / record["collect_s"]
+            record["total_env_steps"] = record["env_steps"] + (history[-1]["total_env_steps"] if history else 0)
+            history.append(record)
+            for name, number in record.items():
+                if name != "iteration":
+                    logger.log_scalar(name, number, step=iteration)
+            progress.update()
+            progress.set_postfix(success=f"{record['success_rate']:.0%}", steps_per_s=f"{record['env_steps_per_s']:.0f}")
+            if iteration % config.checkpoint_every == 0 or iteration == config.iterations:
+                state = {"iteration": iteration, "config": current, "rng": torch.get_rng_state(), "history": history}
+                save_checkpoint(output_dir, f"iter-{iteration:06d}", policy, {**state, **algorithm.state()}, algorithm.modules)
+    finally:
+        progress.close()
+        collector.shutdown()
+    residual_dir = save_residual(algorithm.actor, output_dir / "residual")
+    plot_success_curve(history, output_dir / "success_curve.png")
+    return ResidualResult(iteration, residual_dir, history)
+
+
 def train_residual(
     policy: HealthConditionedVLA, config: ResidualPPOConfig, output_dir: str | os.PathLike, logger_type: str = "csv"
 ) -> ResidualResult:
-    """Train a residual on the frozen ``policy`` under random health; resumes from ``output_dir/latest`` when it exists.
-
-    A resumed run restores the residual, the critic, the optimiser, the RNG and the history, and
-    starts fresh episodes (seeded by the iteration), so it is not bit-identical to an uninterrupted run.
-    """
+    """Train a residual with PPO on the frozen ``policy`` under random health; resumes from ``output_dir/latest``
+    (see :func:`run_residual_training`)."""
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
@@ -205,70 +318,28 @@ def train_residual(
     optimizer = torch.optim.Adam(
         [{"params": list(actor.parameters()), "lr": config.lr}, {"params": list(critic.parameters()), "lr": config.critic_lr}]
     )
-    modules = {ACTOR_FILE: actor, CRITIC_FILE: critic}
-    history: list[dict[str, float]] = []
-    iteration = _resume(output_dir, policy, modules, optimizer, config, history)
 
-    env = make_residual_env(
-        config.num_envs,
-        config.health,
-        policy.config.backbone.image_size,
-        (config.seed, iteration),
-        max_episode_steps=config.max_episode_steps,
-        chunk_size=policy.config.head.chunk_size,
+    def make_collector(iteration: int) -> Collector:
+        chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
+        return Collector(
+            config.make_env(policy, iteration),
+            make_residual_policy(chunk_policy, actor, explore=True),
+            frames_per_batch=config.num_envs * config.steps_per_env,
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+        )
+
+    algorithm = ResidualAlgorithm(
+        name="residual_ppo",
+        actor=actor,
+        modules={ACTOR_FILE: actor, CRITIC_FILE: critic},
+        update=lambda batch: _update(batch, advantage, loss_module, optimizer, config),
+        state=lambda: {"optimizer": optimizer.state_dict()},
+        load_state=lambda state: optimizer.load_state_dict(state["optimizer"]),
     )
-    chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
-    collector = Collector(
-        env,
-        make_residual_policy(chunk_policy, actor, explore=True),
-        frames_per_batch=config.num_envs * config.steps_per_env,
-        total_frames=-1,
-        exploration_type=ExplorationType.RANDOM,
-    )
-    logger = get_logger(logger_type, logger_name=str(output_dir / "logs"), experiment_name="residual_ppo")
-    progress = tqdm(total=config.iterations, initial=iteration, desc="residual ppo", unit="iter")
-    batches = iter(collector)
-    started_run = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
-    try:
-        while iteration < config.iterations:
-            started = time.perf_counter()
-            batch = next(batches)
-            collected = time.perf_counter()
-            record = _episode_stats(batch)
-            record.update(_update(batch, advantage, loss_module, optimizer, config))
-            iteration += 1
-            now = time.perf_counter()
-            record.update(
-                iteration=iteration,
-                collect_s=collected - started,
-                update_s=now - collected,
-                wall_s=now - started_run,
-                log_std=float(actor.log_std.detach().mean()),
-            )
-            record["env_steps_per_s"] = record["env_steps"] / record["collect_s"]
-            record["total_env_steps"] = record["env_steps"] + (history[-1]["total_env_steps"] if history else 0)
-            history.append(record)
-            for name, number in record.items():
-                if name != "iteration":
-                    logger.log_scalar(name, number, step=iteration)
-            progress.update()
-            progress.set_postfix(success=f"{record['success_rate']:.0%}", steps_per_s=f"{record['env_steps_per_s']:.0f}")
-            if iteration % config.checkpoint_every == 0 or iteration == config.iterations:
-                state = {
-                    "iteration": iteration,
-                    "config": dataclasses.asdict(config),
-                    "optimizer": optimizer.state_dict(),
-                    "rng": torch.get_rng_state(),
-                    "history": history,
-                }
-                save_checkpoint(output_dir, f"iter-{iteration:06d}", policy, state, modules)
-    finally:
-        progress.close()
-        collector.shutdown()
-    residual_dir = save_residual(actor, output_dir / "residual")
-    plot_learning_curve(history, output_dir / "learning_curve.png")
-    plot_success_curve(history, output_dir / "success_curve.png")
-    return ResidualResult(iteration, residual_dir, history)
+    result = run_residual_training(policy, config, output_dir, algorithm, make_collector, logger_type)
+    plot_learning_curve(result.history, output_dir / "learning_curve.png")
+    return result
 
 
 def _episode_stats(batch: TensorDictBase) -> dict[str, float]:
@@ -306,19 +377,3 @@ def _update(
                     totals[name] = totals.get(name, 0.0) + float(losses[name].detach().mean())
             totals["loss"] = totals.get("loss", 0.0) + float(loss.detach())
     return {name: total / steps for name, total in totals.items()}
-
-
-def _resume(output_dir: Path, policy, modules, optimizer, config: ResidualPPOConfig, history: list) -> int:
-    """Load the latest checkpoint into the given objects; returns its iteration (0 when there is none)."""
-    current = dataclasses.asdict(config)
-    free = ("iterations", "checkpoint_every")
-    state = load_checkpoint(
-        output_dir, policy, modules, check=lambda s: check_same_settings(output_dir, s["config"], current, free)
-    )
-    if state is None:
-        return 0
-    optimizer.load_state_dict(state["optimizer"])
-    torch.set_rng_state(state["rng"])
-    history.extend(state["history"])
-    print(f"resuming {output_dir} from iteration {state['iteration']}")
-    return int(state["iteration"])
