@@ -20,6 +20,8 @@ from hvla.modules.residual import (
     BASE_ACTION_KEY,
     CHUNK_STEP_KEY,
     CRITIC_INPUT_KEYS,
+    RESIDUAL_INPUT_KEYS,
+    RESIDUAL_LOC_KEY,
     RESIDUAL_LOG_PROB_KEY,
     RESIDUAL_SAMPLE_KEY,
     RESIDUAL_VALUE_KEY,
@@ -33,7 +35,7 @@ from hvla.modules.residual import (
     save_residual,
 )
 from hvla.trainers.checkpointing import latest_checkpoint
-from hvla.trainers.residual import ACTOR_FILE, ResidualPPOConfig, _update, train_residual
+from hvla.trainers.residual import ACTOR_FILE, ResidualPPOConfig, _update, make_residual_collector, train_residual
 
 
 def _perturbed(actor: ResidualActor) -> ResidualActor:
@@ -157,6 +159,8 @@ def test_a_ppo_update_raises_the_return_of_an_easy_problem():
         ({"scale": 0.0}, "scale"),
         ({"weakness": (0.9, 0.2)}, "weakness"),
         ({"gamma": 1.5}, "gamma"),
+        ({"collector_workers": 0}, "collector_workers"),
+        ({"collector_backend": "mpi"}, "--residual.collector_backend"),
     ],
 )
 def test_bad_residual_settings_are_rejected_at_construction(overrides, message):
@@ -201,3 +205,23 @@ def test_partial_reset_of_a_batched_env_keeps_running():
     env.base_env._elapsed[0] = 2  # row 0's episode ends three steps before row 1's
     rollout = env.rollout(8, auto_reset=False, tensordict=reset, break_when_any_done=False)
     assert rollout["next", "done"].squeeze(-1).sum(-1).tolist() == [2, 1]
+
+
+def test_two_collector_processes_act_with_the_residual_synced_after_an_update():
+    config = ResidualPPOConfig.tiny(max_episode_steps=12, collector_workers=2)
+    actor = ResidualActor(config.spec)
+    collector = make_residual_collector(config, _policy(), actor, iteration=0)
+    try:
+        batches = iter(collector)
+        first = next(batches)
+        assert first.batch_size == (2, 2, 16)  # workers, arms, steps: time stays last
+        assert first[RESIDUAL_LOC_KEY].abs().max() == 0  # the zero-initialised residual
+        assert not torch.equal(first["init_state_id"][0], first["init_state_id"][1])  # each worker draws its own starts
+        _perturbed(actor)
+        collector.update_policy_weights_()
+        second = next(batches)
+        with torch.no_grad():
+            expected, _ = actor(*[second[key] for key in RESIDUAL_INPUT_KEYS])
+        assert expected.abs().max() > 0 and torch.allclose(second[RESIDUAL_LOC_KEY], expected, atol=1e-5)
+    finally:
+        collector.shutdown()

@@ -142,6 +142,7 @@ def test_sac_updates_with_expert_prior_data_raise_the_return_of_an_easy_problem(
         ({"utd_ratio": 0.0}, "--sac.utd_ratio"),
         ({"buffer_size": 100}, "--sac.buffer_size"),
         ({"scale": 0.0}, "scale"),
+        ({"collector_workers": 2}, "--sac.collector_workers"),
     ],
 )
 def test_bad_sac_settings_are_rejected_at_construction(overrides, message):

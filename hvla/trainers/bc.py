@@ -96,7 +96,9 @@ class TrainConfig:
         _require(self.lr > 0, f"--train.lr must be > 0, got {self.lr}")
         _require(self.weight_decay >= 0, f"--train.weight_decay must be >= 0, got {self.weight_decay}")
         _require(self.warmup_steps >= 0, f"--train.warmup_steps must be >= 0, got {self.warmup_steps}")
-        _require(self.decay_step is None or self.decay_step >= 0, f"--train.decay_step must be >= 0 or null, got {self.decay_step}")
+        _require(
+            self.decay_step is None or self.decay_step >= 0, f"--train.decay_step must be >= 0 or null, got {self.decay_step}"
+        )
         _require(0 < self.decay_factor <= 1, f"--train.decay_factor must lie in (0, 1], got {self.decay_factor}")
         _require(self.num_workers >= 0, f"--train.num_workers must be >= 0, got {self.num_workers}")
         _require(self.grad_clip is None or self.grad_clip > 0, f"--train.grad_clip must be > 0 or null, got {self.grad_clip}")
@@ -206,7 +208,11 @@ def train(
     )
     # batch_size=1 and shuffle=False are what DataLoader demands alongside a batch_sampler.
     loader = make_dataloader(
-        dataset, batch_size=1, shuffle=False, batch_sampler=sampler, num_workers=config.num_workers,
+        dataset,
+        batch_size=1,
+        shuffle=False,
+        batch_sampler=sampler,
+        num_workers=config.num_workers,
         pin_memory=device.type == "cuda",
     )
     batches = iter(loader)  # draws the loader's base seed from torch's RNG: restore it afterwards

@@ -135,7 +135,9 @@ def check_same_settings(output_dir: Path, saved: dict, current: dict, free: Sequ
     differing = sorted(k for k in current if k not in free and saved.get(k) != current[k])
     if differing:
         changes = ", ".join(f"{k}: {saved.get(k)} vs {current[k]}" for k in differing)
-        raise ValueError(f"{output_dir} holds a run with other settings ({changes}); use another output directory or the same settings")
+        raise ValueError(
+            f"{output_dir} holds a run with other settings ({changes}); use another output directory or the same settings"
+        )
 
 
 def load_policy_weights(policy: HealthConditionedVLA, checkpoint: Path) -> None:

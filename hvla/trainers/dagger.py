@@ -79,12 +79,16 @@ def fine_tune(
 
     The frozen head keeps the normalisation statistics the base was trained with.
     """
-    policy = HealthConditionedVLA.from_base(base, healthy_anchored=method.healthy_anchored, health_residual=method.health_residual)
+    policy = HealthConditionedVLA.from_base(
+        base, healthy_anchored=method.healthy_anchored, health_residual=method.health_residual
+    )
     dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
     result = train(policy, dataset, train_config, output, trainable=method.trainable, logger_type=logger_type)
     if current_world().is_main:
-        print(f"fine-tuned {result.steps} steps ({', '.join(method.trainable)}) on {len(dataset)} frames, "
-              f"final loss {result.final_loss:.4f}")
+        print(
+            f"fine-tuned {result.steps} steps ({', '.join(method.trainable)}) on {len(dataset)} frames, "
+            f"final loss {result.final_loss:.4f}"
+        )
     return result
 
 

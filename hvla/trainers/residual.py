@@ -18,6 +18,7 @@ residual, :func:`~hvla.modules.residual.load_residual`), ``logs/``, ``learning_c
 """
 
 import dataclasses
+import functools
 import os
 import time
 from collections.abc import Callable
@@ -60,6 +61,8 @@ from hvla.objectives.ppo import add_potential_shaping
 from hvla.trainers.checkpointing import check_same_settings, load_checkpoint, save_checkpoint
 
 ACTOR_FILE, CRITIC_FILE = "residual_actor.safetensors", "residual_critic.safetensors"
+#: ``--residual.collector_backend``: torchrl's multi-process collector on this machine, or its Ray collector.
+COLLECTOR_BACKENDS = ("process", "ray")
 
 
 @dataclass
@@ -108,6 +111,11 @@ class ResidualConfig:
     seed: int = 0
     # Publish a resumable checkpoint every this many iterations.
     checkpoint_every: int = 5
+    # Collector processes, each stepping its own batched env (torchrl's multi-process collector, the residual's weights
+    # synced after every update); 1 collects in this process.
+    collector_workers: int = 1
+    # Where they run: process (this machine) or ray (the Ray cluster RAY_ADDRESS names; docs/rl.md).
+    collector_backend: str = "process"
 
     #: The flag group of this config in ``recipes/rl_refine.py`` (named in errors).
     flag_group: ClassVar[str] = "residual"
@@ -115,7 +123,13 @@ class ResidualConfig:
     tiny_settings: ClassVar[dict[str, Any]] = {}
 
     def __post_init__(self) -> None:
-        self.require_at_least_one("iterations", "num_envs", "steps_per_env", "max_episode_steps", "checkpoint_every")
+        self.require_at_least_one(
+            "iterations", "num_envs", "steps_per_env", "max_episode_steps", "checkpoint_every", "collector_workers"
+        )
+        if self.collector_backend not in COLLECTOR_BACKENDS:
+            raise ValueError(
+                f"--{self.flag_group}.collector_backend must be one of {list(COLLECTOR_BACKENDS)}, got {self.collector_backend!r}"
+            )
         for name in ("lr", "critic_lr"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"--{self.flag_group}.{name} must be > 0, got {getattr(self, name)}")
@@ -163,16 +177,22 @@ class ResidualConfig:
             onset_steps=tuple(self.onset_steps),
         )
 
-    def make_env(self, policy: HealthConditionedVLA, iteration: int) -> TransformedEnv:
-        """The batched training env, its starts seeded by (seed, iteration) so a resumed run draws fresh ones."""
-        return make_residual_env(
+    def env_factory(self, policy: HealthConditionedVLA, iteration: int, *stream: int) -> Callable[[], TransformedEnv]:
+        """A picklable builder of the batched training env, its starts seeded by (seed, iteration, *stream): a resumed
+        run draws fresh ones, and each collector process (``stream`` = its index) its own."""
+        return functools.partial(
+            make_residual_env,
             self.num_envs,
             self.health,
             policy.config.backbone.image_size,
-            (self.seed, iteration),
+            (self.seed, iteration, *stream),
             max_episode_steps=self.max_episode_steps,
             chunk_size=policy.config.head.chunk_size,
         )
+
+    def make_env(self, policy: HealthConditionedVLA, iteration: int) -> TransformedEnv:
+        """The batched training env in this process (see :meth:`env_factory`)."""
+        return self.env_factory(policy, iteration)()
 
 
 @dataclass
@@ -264,6 +284,7 @@ def run_residual_training(
             collected = time.perf_counter()
             record = _episode_stats(batch)
             record.update(algorithm.update(batch))
+            collector.update_policy_weights_()  # collector processes act with the updated residual from the next batch
             iteration += 1
             now = time.perf_counter()
             record.update(
@@ -319,16 +340,6 @@ def train_residual(
         [{"params": list(actor.parameters()), "lr": config.lr}, {"params": list(critic.parameters()), "lr": config.critic_lr}]
     )
 
-    def make_collector(iteration: int) -> Collector:
-        chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
-        return Collector(
-            config.make_env(policy, iteration),
-            make_residual_policy(chunk_policy, actor, explore=True),
-            frames_per_batch=config.num_envs * config.steps_per_env,
-            total_frames=-1,
-            exploration_type=ExplorationType.RANDOM,
-        )
-
     algorithm = ResidualAlgorithm(
         name="residual_ppo",
         actor=actor,
@@ -337,9 +348,40 @@ def train_residual(
         state=lambda: {"optimizer": optimizer.state_dict()},
         load_state=lambda state: optimizer.load_state_dict(state["optimizer"]),
     )
+    make_collector = functools.partial(make_residual_collector, config, policy, actor)
     result = run_residual_training(policy, config, output_dir, algorithm, make_collector, logger_type)
     plot_learning_curve(result.history, output_dir / "learning_curve.png")
     return result
+
+
+def make_residual_collector(
+    config: ResidualConfig, policy: HealthConditionedVLA, actor: ResidualActor, iteration: int
+) -> Collector:
+    """The exploring residual on ``config``'s batched env(s): torchrl's ``Collector`` here, or with
+    ``collector_workers > 1`` its multi-process (or Ray) collector, one batched env per worker, whose
+    batches stack the workers' ``[num_envs, steps]`` ones (time stays last, as GAE reads it);
+    ``update_policy_weights_()`` sends the residual's new weights to the workers."""
+    chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
+    acting = make_residual_policy(chunk_policy, actor, explore=True)
+    frames = config.num_envs * config.steps_per_env
+    if config.collector_workers == 1:
+        return Collector(
+            config.make_env(policy, iteration),
+            acting,
+            frames_per_batch=frames,
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+        )
+    return Collector(
+        [config.env_factory(policy, iteration, worker) for worker in range(config.collector_workers)],
+        acting,
+        num_collectors=config.collector_workers,
+        sync=True,
+        backend=config.collector_backend,
+        frames_per_batch=frames * config.collector_workers,
+        total_frames=-1,
+        exploration_type=ExplorationType.RANDOM,
+    )
 
 
 def _episode_stats(batch: TensorDictBase) -> dict[str, float]:

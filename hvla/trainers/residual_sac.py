@@ -30,14 +30,11 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from hvla.keys import ACTION_DIM
-from hvla.modules import ChunkedPolicy, HealthConditionedVLA
+from hvla.modules import HealthConditionedVLA
 from hvla.modules.residual import (
-    BASE_ACTION_KEY,
-    CHUNK_STEP_KEY,
     RESIDUAL_LOG_PROB_KEY,
     RESIDUAL_QVALUE_KEY,
     RESIDUAL_SAMPLE_KEY,
@@ -45,10 +42,16 @@ from hvla.modules.residual import (
     ResidualQCritic,
     ResidualSpec,
     make_residual_actor,
-    make_residual_policy,
     make_residual_qvalue,
 )
-from hvla.trainers.residual import ACTOR_FILE, ResidualAlgorithm, ResidualConfig, ResidualResult, run_residual_training
+from hvla.trainers.residual import (
+    ACTOR_FILE,
+    ResidualAlgorithm,
+    ResidualConfig,
+    ResidualResult,
+    make_residual_collector,
+    run_residual_training,
+)
 from hvla.trainers.residual_transitions import ResidualTransitions, record_prior_transitions
 
 
@@ -92,6 +95,11 @@ class ResidualSACConfig(ResidualConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         self.require_at_least_one("batch_size", "num_qvalue_nets")
+        if self.collector_workers != 1:
+            raise ValueError(
+                "--sac.collector_workers must be 1: the off-policy residual completes each arm's transitions from its next "
+                "step, in one process (multi-process collection is residual_ppo's)"
+            )
         if not 0 <= self.prior_fraction < 1:
             raise ValueError(f"--sac.prior_fraction must lie in [0, 1), got {self.prior_fraction}")
         if self.prior_fraction > 0 and self.prior_transitions < 1:
@@ -236,14 +244,7 @@ def train_residual_sac(
                 f"prior data: {len(sac.prior)} expert transitions, {stats['episodes']} episodes ended, "
                 f"{stats['success_rate']:.0%} successful"
             )
-        chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
-        return Collector(
-            config.make_env(policy, iteration),
-            make_residual_policy(chunk_policy, actor, explore=True),
-            frames_per_batch=config.num_envs * config.steps_per_env,
-            total_frames=-1,
-            exploration_type=ExplorationType.RANDOM,
-        )
+        return make_residual_collector(config, policy, actor, iteration)
 
     algorithm = ResidualAlgorithm(
         name="residual_sac",

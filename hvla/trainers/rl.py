@@ -125,7 +125,10 @@ class RefineConfig:
     def health(self) -> HealthDistribution:
         """The distribution each episode's health is drawn from."""
         return HealthDistribution(
-            healthy_probability=self.healthy_probability, num_degraded=tuple(self.num_degraded), weakness=tuple(self.weakness), continuous=True
+            healthy_probability=self.healthy_probability,
+            num_degraded=tuple(self.num_degraded),
+            weakness=tuple(self.weakness),
+            continuous=True,
         )
 
 
