@@ -1,11 +1,16 @@
-"""Residual PPO: a per-step residual (``hvla.modules.residual``) on a frozen chunk policy, trained on-policy.
+"""Residual PPO: a per-step residual (``hvla.modules.residual``) on a frozen chunk policy, trained on-policy; and the
+settings and loop every residual algorithm shares (residual SAC: :mod:`hvla.trainers.residual_sac`).
 
-:func:`train_residual` is the loop: a torchrl ``Collector`` on one batched env
+:func:`train_residual` is PPO: a torchrl ``Collector`` on one batched env
 (:func:`~hvla.envs.refine.make_residual_env`, ``num_envs`` arms in this process, random health
-per episode) -> GAE with an asymmetric critic -> ``ClipPPOLoss`` epochs over the residual, with
-checkpoints and resume (``hvla.trainers.checkpointing``) and a learning-curve PNG. The chunk
-policy stays frozen and plans from the cameras only at chunk starts; between them only the
-residual's MLP runs, on state the env reports without rendering.
+per episode), or with ``collector_workers > 1`` torchrl's multi-process (or Ray) collector, one
+batched env per worker, the residual's weights synced after every update
+(:func:`make_residual_collector`) -> GAE with an asymmetric critic -> ``ClipPPOLoss`` epochs over
+the residual. :func:`run_residual_training` is the loop around an algorithm's update
+(:class:`ResidualAlgorithm`): resume, collect, update, log, checkpoint
+(``hvla.trainers.checkpointing``). The chunk policy stays frozen and plans from the cameras
+only at chunk starts; between them only the residual's MLP runs, on state the env reports
+without rendering.
 
 What torchrl lacks and is written here: the chunk policy's per-row plan cache lives in
 :class:`~hvla.modules.ChunkedPolicy` (torchrl's ``MultiStepActorWrapper`` breaks on our envs, see
@@ -13,7 +18,7 @@ there), and ``EpisodeStarts`` draws training init states per row.
 
 Layout of ``output_dir``: ``checkpoints/iter-XXXXXX/`` (the frozen policy, ``residual_actor`` and
 ``residual_critic`` safetensors, ``trainer_state.pt``), ``latest``, ``residual/`` (the trained
-residual, :func:`~hvla.modules.residual.load_residual`), ``logs/``, ``learning_curve.png`` (per iteration) and
+residual, :func:`~hvla.modules.residual.load_residual`), ``logs/``, ``learning_curve.png`` (per iteration, PPO) and
 ``success_curve.png`` (against env steps and wall time).
 """
 
