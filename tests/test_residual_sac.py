@@ -132,6 +132,27 @@ def test_sac_updates_with_expert_prior_data_raise_the_return_of_an_easy_problem(
     assert last > first + 0.5 * abs(first), (first, last)
 
 
+def test_critic_warmup_trains_the_critics_alone_then_the_penalised_actor_moves():
+    torch.manual_seed(0)
+    config = ResidualSACConfig.tiny(critic_warmup_updates=3, residual_penalty=1.0)
+    actor = ResidualActor(config.spec)
+    sac = ResidualSAC(actor, config)
+    target = torch.full((ACTION_DIM,), 0.2)
+    sac.prior.extend(_bandit(actor, 32, target, sample=target / config.scale))
+    sac.online.extend(_bandit(actor, 64, target))
+    start = {name: value.clone() for name, value in actor.state_dict().items()}
+    critics = sac.loss.qvalue_network_params.clone()
+    for _ in range(3):
+        sac.update(sac.sample())
+    assert all(torch.equal(start[name], value) for name, value in actor.state_dict().items())
+    assert not all(
+        torch.equal(a, b) for a, b in zip(critics.values(True, True), sac.loss.qvalue_network_params.values(True, True))
+    )
+    sac.update(sac.sample())
+    assert not all(torch.equal(start[name], value) for name, value in actor.state_dict().items())
+    assert sac.state_dict()["updates_done"] == 4
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
@@ -143,6 +164,7 @@ def test_sac_updates_with_expert_prior_data_raise_the_return_of_an_easy_problem(
         ({"buffer_size": 100}, "--sac.buffer_size"),
         ({"scale": 0.0}, "scale"),
         ({"collector_workers": 2}, "--sac.collector_workers"),
+        ({"residual_penalty": -1.0}, "--sac.critic_warmup_updates and --sac.residual_penalty"),
     ],
 )
 def test_bad_sac_settings_are_rejected_at_construction(overrides, message):

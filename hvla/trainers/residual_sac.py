@@ -35,6 +35,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from hvla.keys import ACTION_DIM
 from hvla.modules import HealthConditionedVLA
 from hvla.modules.residual import (
+    RESIDUAL_INPUT_KEYS,
     RESIDUAL_LOG_PROB_KEY,
     RESIDUAL_QVALUE_KEY,
     RESIDUAL_SAMPLE_KEY,
@@ -83,6 +84,11 @@ class ResidualSACConfig(ResidualConfig):
     # Initial entropy temperature and its learning rate (tuned towards SAC's target entropy, -7).
     alpha_init: float = 0.1
     alpha_lr: float = 3e-4
+    # Updates that train the critics alone before the actor starts (its first gradients follow an untrained Q).
+    critic_warmup_updates: int = 0
+    # Weight of the penalty on the deterministic correction, mean tanh(loc)^2, in the actor's loss: keeps the residual
+    # near BC (zero) where Q does not say otherwise (0: plain SAC).
+    residual_penalty: float = 0.0
 
     flag_group: ClassVar[str] = "sac"
     tiny_settings: ClassVar[dict[str, Any]] = {
@@ -95,6 +101,11 @@ class ResidualSACConfig(ResidualConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         self.require_at_least_one("batch_size", "num_qvalue_nets")
+        if self.critic_warmup_updates < 0 or self.residual_penalty < 0:
+            raise ValueError(
+                f"--sac.critic_warmup_updates and --sac.residual_penalty must be >= 0, got {self.critic_warmup_updates}, "
+                f"{self.residual_penalty}"
+            )
         if self.collector_workers != 1:
             raise ValueError(
                 "--sac.collector_workers must be 1: the off-policy residual completes each arm's transitions from its next "
@@ -159,8 +170,10 @@ class ResidualSAC:
         self.prior = None
         if config.prior_fraction > 0:
             self.prior = TensorDictReplayBuffer(storage=LazyTensorStorage(config.prior_transitions), batch_size=config.prior_rows)
+        self.actor = actor
         self.transitions = ResidualTransitions(config.shaping_coef, config.gamma)
         self.owed_updates = 0.0
+        self.updates_done = 0
 
     def __call__(self, batch: TensorDictBase) -> dict[str, float]:
         """Store ``batch``'s complete transitions, then the updates they buy (none before the warm-up); mean losses."""
@@ -183,9 +196,15 @@ class ResidualSAC:
         return online if self.prior is None else torch.cat([online, self.prior.sample()])
 
     def update(self, minibatch: TensorDictBase) -> dict[str, float]:
-        """One gradient step on actor, critics and temperature, then the target critics' Polyak step."""
+        """One gradient step on the critics and (after the critic warm-up) actor, its correction penalty and the
+        temperature, then the target critics' Polyak step."""
         losses = self.loss(minibatch.exclude("index"))
-        loss = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
+        loss = losses["loss_qvalue"]
+        if self.updates_done >= self.config.critic_warmup_updates:
+            loss = loss + losses["loss_actor"] + losses["loss_alpha"]
+            if self.config.residual_penalty > 0:
+                loc, _ = self.actor(*[minibatch.get(key) for key in RESIDUAL_INPUT_KEYS])
+                loss = loss + self.config.residual_penalty * loc.tanh().pow(2).mean()
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite SAC loss {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)
@@ -195,6 +214,7 @@ class ResidualSAC:
             torch.nn.utils.clip_grad_norm_(parameters, self.config.grad_clip)
         self.optimizer.step()
         self.target.step()
+        self.updates_done += 1
         return {name: float(losses[name].detach()) for name in ("loss_actor", "loss_qvalue", "alpha", "entropy")}
 
     def state_dict(self) -> dict[str, Any]:
@@ -203,6 +223,7 @@ class ResidualSAC:
             "optimizer": self.optimizer.state_dict(),
             "online_buffer": self.online.state_dict(),
             "owed_updates": self.owed_updates,
+            "updates_done": self.updates_done,
         }
         return state if self.prior is None else {**state, "prior_buffer": self.prior.state_dict()}
 
@@ -211,6 +232,7 @@ class ResidualSAC:
         self.optimizer.load_state_dict(state["optimizer"])
         self.online.load_state_dict(state["online_buffer"])
         self.owed_updates = state["owed_updates"]
+        self.updates_done = state["updates_done"]
         if self.prior is not None:
             self.prior.load_state_dict(state["prior_buffer"])
 
