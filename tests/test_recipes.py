@@ -45,6 +45,18 @@ def test_bc_finetune_paper_preset_trains_the_projector_and_action_queries_on_exp
     assert config.dagger.rounds == 0 and config.train.steps == 600
 
 
+def test_bc_finetune_broad_health_preset_adds_random_episodes_over_healths_whole_range():
+    config = parse_config(BCFinetuneConfig, ["--config_path", str(PRESETS / "bc_finetune/broad_health.yaml")])
+    assert (config.data.random_episodes, config.train.steps, config.dagger.rounds) == (1500, 2000, 0)
+    assert config.method == BCFinetuneConfig().method
+    random = config.data.random_specs()
+    degraded = [sum(h < 1 for h in spec.health) for spec in random]
+    assert set(degraded) == {0, 1, 2, 3} and degraded.count(1) > degraded.count(2) > degraded.count(3)
+    assert any(spec.onset_step is not None for spec in random)
+    assert len({round(min(spec.health), 3) for spec in random}) > 100  # continuous, not the paper's four levels
+    assert len(config.data.plan()) == len(BCFinetuneConfig().data.plan()) + 1500
+
+
 def test_flags_override_a_preset_field_by_field():
     config = parse_config(BCFinetuneConfig, [
         "--config_path", str(PRESETS / "bc_finetune/paper.yaml"), "--method.healthy_anchored", "true",
