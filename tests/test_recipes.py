@@ -81,9 +81,9 @@ def test_train_presets_are_the_paper_and_cpu_settings():
     assert pretrain.train == PretrainConfig().train and pretrain.train.steps == 3000
 
 
-def test_rl_refine_starts_from_the_shipped_health_conditioned_model():
+def test_rl_refine_starts_from_the_best_shipped_health_conditioned_model():
     config = parse_config(RLRefineConfig, [])
-    assert config.checkpoint.parent == SHIPPED_BASE.parent and config.checkpoint.name == "health_residual_dagger"
+    assert config.checkpoint.parent == SHIPPED_BASE.parent and config.checkpoint.name == "health_broad_head"
     model = HealthConditionedVLA.from_pretrained(config.checkpoint)
     assert model.config.use_health and model.config.health_residual
 

@@ -16,8 +16,9 @@ from hvla.trainers.rl import RefineConfig
 #: PPO / GRPO on the policy itself.
 ALGORITHMS = ("residual_ppo", "residual_sac", "chunk_ppo")
 
-#: The shipped health-conditioned model: ``recipes/bc_finetune.py`` on its defaults (docs/results.md).
-BC_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "health_residual_dagger"
+#: The best shipped health-conditioned model: ``recipes/bc_finetune.py`` on the broad_health preset with the head trained
+#: (docs/results.md, "Fine-tuning over health's whole range").
+BC_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "health_broad_head"
 
 
 @dataclass
@@ -35,7 +36,7 @@ class RLRefineConfig:
     """Refine a health-conditioned BC policy under random health vectors: a per-step residual (PPO, or SAC with
     expert prior data), or the chunk-level baseline (PPO or GRPO-style)."""
 
-    # The health-conditioned BC checkpoint (made by `python recipes/bc_finetune.py`).
+    # The health-conditioned BC checkpoint to refine (default: the best shipped one, checkpoints/health_broad_head).
     checkpoint: Path = BC_CHECKPOINT
     # chunk_ppo (chunk-level PPO / GRPO on the policy, --refine.*), residual_ppo (a per-step residual on the frozen
     # policy, --residual.*) or residual_sac (that residual off-policy with expert prior data, --sac.*); the default is
