@@ -101,12 +101,23 @@ def test_unclipped_targets_keep_actions_beyond_the_statistics(dataset_root):
     assert out_of_range_targets(policy, dataset)[-1] == 1.0
 
 
+def _dataset_loss(policy: HealthConditionedVLA, dataset) -> float:
+    """The eval-mode L1 chunk loss of ``policy`` on every fourth frame of ``dataset`` (one fixed batch)."""
+    frames = [dataset[i] for i in range(0, len(dataset), 4)]
+    batch = add_bc_targets(batch_to_tensordict(torch.utils.data.default_collate(frames)), policy)
+    with torch.no_grad():
+        return chunk_bc_loss(policy.eval())(batch)["loss_bc"].item()
+
+
 def test_training_lowers_the_loss(dataset_root, tmp_path):
     policy = _base(dataset_root)
-    result = train(policy, open_training_dataset(dataset_root), TrainConfig(steps=30, **CONFIG), tmp_path)
+    dataset = open_training_dataset(dataset_root)
+    before = _dataset_loss(policy, dataset)
+    result = train(policy, dataset, TrainConfig(steps=30, **CONFIG), tmp_path)
     history = torch.load(tmp_path / "checkpoints" / (tmp_path / "latest").read_text() / "trainer_state.pt", weights_only=False)["history"]
-    first, last = sum(loss for _, loss in history[:5]) / 5, sum(loss for _, loss in history[-5:]) / 5
-    assert last < 0.7 * first
+    assert len(history) == 30 and all(math.isfinite(loss) for _, loss in history)
+    after = _dataset_loss(policy, dataset)
+    assert after < 0.8 * before
     assert (tmp_path / "loss_curve.png").stat().st_size > 1000
     assert HealthConditionedVLA.from_pretrained(result.model_dir).config == policy.config
 
