@@ -64,7 +64,7 @@ def main(config: PretrainConfig) -> None:
         result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
     if not world.is_main:
         return
-    print(f"trained {result.steps} steps, final loss {result.final_loss:.4f}; model in {result.model_dir}")
+    print(f"trained {result.steps} steps, {result.losses()}; model in {result.model_dir}")
     if config.export is not None:
         print(f"exported to {export_model(result.model_dir, config.export)}")
     evaluation = config.eval

@@ -17,6 +17,7 @@ from hvla.data import (
     RecordingConfig,
     Source,
     batch_to_tensordict,
+    hold_out_episodes,
     load_quantile_stats,
     make_dataloader,
     open_training_dataset,
@@ -226,6 +227,48 @@ def test_a_decay_added_on_resume_gives_the_run_with_that_decay(dataset_root, tmp
     # A decay that would have changed steps already taken cannot be added.
     with pytest.raises(ValueError, match="decay_step"):
         train(_base(dataset_root), dataset, TrainConfig(steps=16, **{**decayed, "decay_step": 4}), tmp_path / "extended")
+
+
+def _episodes_of(dataset, frames) -> set[int]:
+    episode = dataset.hf_dataset.select_columns(["episode_index"]).with_format("torch")[:]["episode_index"]
+    return set(episode[list(frames)].tolist())
+
+
+def test_held_out_episodes_share_no_episode_with_training(dataset_root):
+    dataset = open_training_dataset(dataset_root)
+    training, validation = hold_out_episodes(dataset, 1, seed=0)
+    assert sorted(training.indices + validation.indices) == list(range(len(dataset)))
+    assert len(_episodes_of(dataset, validation.indices)) == 1
+    assert not _episodes_of(dataset, validation.indices) & _episodes_of(dataset, training.indices)
+    aggregate = ConcatDataset([dataset, dataset])  # episodes are counted over every part
+    training, validation = hold_out_episodes(aggregate, 3, seed=1)
+    assert sorted(training.indices + validation.indices) == list(range(len(aggregate)))
+    assert len(validation) > len(dataset)  # three of the four episodes, each at least as long as one of dataset's
+    assert hold_out_episodes(dataset, 0) == (dataset, None)
+    with pytest.raises(ValueError, match="cannot hold out 2 of the dataset's 2 episodes"):
+        hold_out_episodes(dataset, 2)
+    with pytest.raises(ValueError, match="validation_episodes must be >= 0"):
+        TrainConfig(validation_episodes=-1)
+
+
+def test_validation_loss_is_logged_without_changing_training(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    validated = {**CONFIG, "validation_episodes": 1, "validate_every": 4}
+    result = train(_base(dataset_root), dataset, TrainConfig(steps=10, **validated), tmp_path / "straight")
+    state = torch.load(tmp_path / "straight" / "checkpoints" / "step-0000010" / TRAINER_STATE, weights_only=False)
+    assert [step for step, _ in state["validation_history"]] == [0, 4, 8, 10]
+    assert result.validation_loss == state["validation_history"][-1][1] < state["validation_history"][0][1]
+    # Validating at other steps leaves the training run as it was, and so does a kill and resume.
+    train(_base(dataset_root), dataset, TrainConfig(steps=10, **{**validated, "validate_every": 3}), tmp_path / "every3")
+    train(_base(dataset_root), dataset, TrainConfig(steps=8, **validated), tmp_path / "killed")
+    shutil.rmtree(tmp_path / "killed" / "model")
+    train(_base(dataset_root, seed=123), dataset, TrainConfig(steps=10, **validated), tmp_path / "killed")
+    resumed = torch.load(tmp_path / "killed" / "checkpoints" / "step-0000010" / TRAINER_STATE, weights_only=False)
+    assert resumed["validation_history"] == state["validation_history"]
+    straight = _weights(tmp_path / "straight" / "model")
+    for other in ("every3", "killed"):
+        for name, value in _weights(tmp_path / other / "model").items():
+            torch.testing.assert_close(value, straight[name], rtol=0, atol=0, msg=f"{other}: {name}")
 
 
 def test_batches_depend_only_on_seed_and_index():

@@ -16,7 +16,7 @@ from lerobot.datasets.io_utils import load_info, load_tasks
 from lerobot.processor.rename_processor import RenameObservationsProcessorStep
 from lerobot.utils.constants import ACTION, DEFAULT_FEATURES
 from tensordict import NonTensorStack, TensorDict
-from torch.utils.data import DataLoader
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 from torchvision.transforms.v2 import Resize
 
 from hvla.data.commits import check_finalized, recover
@@ -175,6 +175,45 @@ class TrainingDataset(LeRobotDataset):
         raise KeyError(f"dataset at {self.root} has no {source}")
 
 
+def dataset_parts(dataset: Dataset) -> list["TrainingDataset"]:
+    """The ``TrainingDataset`` s behind ``dataset`` (itself, the parts of a ``ConcatDataset``, what a ``Subset`` reads)."""
+    if isinstance(dataset, ConcatDataset):
+        return [part for inner in dataset.datasets for part in dataset_parts(inner)]
+    if isinstance(dataset, Subset):
+        return dataset_parts(dataset.dataset)
+    return [dataset]
+
+
+def hold_out_episodes(dataset: Dataset, episodes: int, seed: int = 0) -> tuple[Dataset, Subset | None]:
+    """Split ``dataset`` (a ``TrainingDataset`` or a ``ConcatDataset`` of them) into training and
+    validation frames by whole episodes: ``episodes`` of them, drawn with ``seed``, go to validation,
+    so no validation frame shares an episode with a training frame. ``episodes=0``: (dataset, None).
+    """
+    if episodes == 0:
+        return dataset, None
+    parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
+    ranges, offset = [], 0
+    for part in parts:
+        meta = part.meta.episodes
+        if len(part) != meta["dataset_to_index"][-1] - meta["dataset_from_index"][0]:
+            raise ValueError(f"dataset at {part.root} reads a subset of its episodes; hold episodes out of the whole dataset")
+        start = meta["dataset_from_index"][0]
+        ranges += [
+            (offset + a - start, offset + b - start)
+            for a, b in zip(meta["dataset_from_index"], meta["dataset_to_index"], strict=True)
+        ]
+        offset += len(part)
+    if not 0 < episodes < len(ranges):
+        raise ValueError(
+            f"cannot hold out {episodes} of the dataset's {len(ranges)} episodes for validation: keep some to train on"
+        )
+    held_out = set(torch.randperm(len(ranges), generator=torch.Generator().manual_seed(seed))[:episodes].tolist())
+    frames = {True: [], False: []}
+    for index, (a, b) in enumerate(ranges):
+        frames[index in held_out].extend(range(a, b))
+    return Subset(dataset, frames[False]), Subset(dataset, frames[True])
+
+
 def executed_prefix(executed: torch.Tensor) -> torch.Tensor:
     """Chunk steps (C,) whose earlier steps were all executed as recorded: the target's consistent prefix."""
     return torch.cat([executed.new_ones(1), executed[:-1].long().cumprod(0).bool()])
@@ -194,9 +233,7 @@ def make_dataloader(
     if num_workers > 0:
         loader_kwargs.setdefault("multiprocessing_context", "fork")
         loader_kwargs["worker_init_fn"] = partial(_init_worker, loader_kwargs.get("worker_init_fn"))
-    return DataLoader(
-        dataset, batch_size=batch_size, num_workers=num_workers, shuffle=shuffle, **loader_kwargs
-    )
+    return DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, shuffle=shuffle, **loader_kwargs)
 
 
 def batch_to_tensordict(batch: dict[str, Any]) -> TensorDict:

@@ -80,8 +80,10 @@ def plot_heatmap(matrix: pd.DataFrame, title: str, path: Path, difference: bool 
     return path
 
 
-def plot_loss_curve(history: list[tuple[int, float]], path: Path) -> None:
-    """Training loss per optimiser step (and a moving average), as a PNG."""
+def plot_loss_curve(
+    history: list[tuple[int, float]], path: Path, validation: list[tuple[int, float]] | None = None
+) -> None:
+    """Training loss per optimiser step (and a moving average), and the validation loss if given, as a PNG."""
     if not history:
         return
     steps, losses = zip(*history, strict=True)
@@ -90,6 +92,8 @@ def plot_loss_curve(history: list[tuple[int, float]], path: Path) -> None:
     figure, axis = plt.subplots(figsize=(6, 3.5))
     axis.plot(steps, losses, alpha=0.3, label="loss")
     axis.plot(steps[window - 1 :], smooth, label=f"mean of {window}")
+    if validation:
+        axis.plot(*zip(*validation, strict=True), marker="o", label="validation (held-out episodes)")
     axis.set_xlabel("optimiser step")
     axis.set_ylabel("L1 on normalised chunk")
     axis.set_yscale("log")

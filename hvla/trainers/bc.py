@@ -18,17 +18,17 @@ import dataclasses
 import math
 import os
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from lerobot.utils.constants import ACTION, OBS_STATE
-from torch.utils.data import ConcatDataset, Dataset, Sampler
+from torch.utils.data import Dataset, Sampler, Subset
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from hvla.data import batch_to_tensordict, make_dataloader, read_episode_metadata
+from hvla.data import batch_to_tensordict, dataset_parts, hold_out_episodes, make_dataloader, read_episode_metadata
 from hvla.data.features import CAMERA_FEATURES, META_SUCCESS
 from hvla.devices import autocast, check_device_flags, cpu_copy, resolve_device
 from hvla.distributed import (
@@ -83,6 +83,12 @@ class TrainConfig:
     num_workers: int = 2
     # Log the loss every this many steps.
     log_every: int = 20
+    # Whole episodes of the data held out of training for a validation loss (0: none; drawn with seed).
+    validation_episodes: int = 0
+    # Compute the validation loss before training and every this many steps (with validation_episodes).
+    validate_every: int = 200
+    # Validation frames the loss averages over: a fixed draw from the held-out episodes (all if fewer).
+    validation_frames: int = 512
     # Publish a resumable checkpoint every this many steps.
     checkpoint_every: int = 200
     # Where the model trains: auto (cuda, else mps, else cpu), cpu, cuda, cuda:<index> or mps (data stays on the CPU).
@@ -91,7 +97,15 @@ class TrainConfig:
     precision: str = "fp32"
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "grad_accumulation", "log_every", "checkpoint_every"):
+        for name in (
+            "steps",
+            "batch_size",
+            "grad_accumulation",
+            "log_every",
+            "checkpoint_every",
+            "validate_every",
+            "validation_frames",
+        ):
             _require(getattr(self, name) >= 1, f"--train.{name} must be >= 1, got {getattr(self, name)}")
         _require(self.lr > 0, f"--train.lr must be > 0, got {self.lr}")
         _require(self.weight_decay >= 0, f"--train.weight_decay must be >= 0, got {self.weight_decay}")
@@ -100,6 +114,7 @@ class TrainConfig:
             self.decay_step is None or self.decay_step >= 0, f"--train.decay_step must be >= 0 or null, got {self.decay_step}"
         )
         _require(0 < self.decay_factor <= 1, f"--train.decay_factor must lie in (0, 1], got {self.decay_factor}")
+        _require(self.validation_episodes >= 0, f"--train.validation_episodes must be >= 0, got {self.validation_episodes}")
         _require(self.num_workers >= 0, f"--train.num_workers must be >= 0, got {self.num_workers}")
         _require(self.grad_clip is None or self.grad_clip > 0, f"--train.grad_clip must be > 0 or null, got {self.grad_clip}")
         check_launch(self.device, self.batch_size, "train.")
@@ -159,6 +174,13 @@ class TrainResult:
     steps: int
     final_loss: float
     model_dir: Path
+    # The last validation loss (nan without validation_episodes).
+    validation_loss: float = math.nan
+
+    def losses(self) -> str:
+        """The final training loss, and the validation loss where there is one, as a phrase."""
+        validation = "" if math.isnan(self.validation_loss) else f", validation loss {self.validation_loss:.4f}"
+        return f"final loss {self.final_loss:.4f}{validation}"
 
 
 def train(
@@ -172,7 +194,10 @@ def train(
     """Train ``policy`` on ``dataset`` (from ``hvla.data.open_training_dataset``) with chunk L1 BC.
 
     ``trainable`` names parameter groups to train (``policy.parameter_groups()``); None trains
-    everything. Resumes from ``output_dir/latest`` when it exists (on any device). Refuses a dataset
+    everything. With ``config.validation_episodes`` whole episodes are held out (:func:`hold_out_episodes`)
+    and the eval-mode loss on a fixed draw of their frames is logged as ``loss_bc_validation``
+    before training and every ``validate_every`` steps (rank 0 alone; training's RNG is left as it
+    was, so resuming stays exact). Resumes from ``output_dir/latest`` when it exists (on any device). Refuses a dataset
     of other image or state sizes than the model's (:func:`check_dataset_fits`); warns when a
     dataset holds no successful episode (see :func:`warn_without_successes`). ``policy`` is moved to
     ``config.device`` and stays there; each batch crosses to it once. Inside
@@ -185,6 +210,7 @@ def train(
     if world.is_main:
         warn_without_successes(dataset)
     output_dir.mkdir(parents=True, exist_ok=True)
+    dataset, validation = hold_out_episodes(dataset, config.validation_episodes, config.seed)
     torch.manual_seed(config.seed + world.rank)
     policy.to(device)
     if trainable is None:
@@ -198,7 +224,11 @@ def train(
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, config.learning_rate_factor)
     history: list[tuple[int, float]] = []
-    step, rng_state = _resume(output_dir, policy, optimizer, scheduler, config, history)
+    validation_history: list[tuple[int, float]] = []
+    step, rng_state = _resume(output_dir, policy, optimizer, scheduler, config, history, validation_history)
+    validate = (
+        _validation_loss_fn(policy, loss_module, validation, config, device) if validation is not None and world.is_main else None
+    )
     model = data_parallel(loss_module)  # after the resume, which loads weights in place
 
     logger = get_logger(logger_type, logger_name=str(output_dir / "logs"), experiment_name="train") if world.is_main else None
@@ -218,6 +248,8 @@ def train(
     batches = iter(loader)  # draws the loader's base seed from torch's RNG: restore it afterwards
     if rng_state is not None:
         torch.set_rng_state(rng_state)
+    if validate is not None and step == 0:
+        validation_history.append((0, validate()))
     policy.train()
     progress = tqdm(total=config.steps, initial=step, desc="training", unit="step", disable=not world.is_main)
     running, micro_done = 0.0, 0
@@ -248,6 +280,10 @@ def train(
         progress.update()
         progress.set_postfix(loss=f"{running:.4f}")
         running, micro_done = 0.0, 0
+        if validate is not None and (step % config.validate_every == 0 or step == config.steps):
+            validation_history.append((step, validate()))
+            logger.log_scalar("loss_bc_validation", validation_history[-1][1], step=step)
+            progress.set_postfix(loss=f"{history[-1][1]:.4f}", validation=f"{validation_history[-1][1]:.4f}")
         if step % config.checkpoint_every == 0 or step == config.steps:
             rng_by_rank = gather_objects(torch.get_rng_state())
             if world.is_main:
@@ -258,6 +294,7 @@ def train(
                     "scheduler": scheduler.state_dict(),
                     "rng": rng_by_rank[0],
                     "history": history,
+                    "validation_history": validation_history,
                 }
                 if world.size > 1:
                     state["rng_by_rank"] = rng_by_rank
@@ -267,9 +304,35 @@ def train(
     model_dir = output_dir / "model"
     if world.is_main:
         policy.save_pretrained(model_dir)
-        plot_loss_curve(history, output_dir / "loss_curve.png")
+        plot_loss_curve(history, output_dir / "loss_curve.png", validation_history)
     barrier()  # the model is written before any process goes on to read it
-    return TrainResult(step, history[-1][1] if history else math.nan, model_dir)
+    last_validation = validation_history[-1][1] if validation_history else math.nan
+    return TrainResult(step, history[-1][1] if history else math.nan, model_dir, last_validation)
+
+
+def _validation_loss_fn(
+    policy: HealthConditionedVLA, loss_module, validation: Subset, config: TrainConfig, device: torch.device
+) -> Callable[[], float]:
+    """A function returning the eval-mode BC loss over a fixed draw of ``validation``'s frames,
+    weighted by each batch's unpadded chunk steps, leaving the policy's mode and torch's RNG as they were."""
+    draw = torch.randperm(len(validation), generator=torch.Generator().manual_seed(config.seed))[: config.validation_frames]
+    frames = Subset(validation, sorted(draw.tolist()))
+
+    def validation_loss() -> float:
+        was_training = policy.training
+        policy.eval()
+        total, weight = 0.0, 0
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            for batch in make_dataloader(frames, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers):
+                batch = add_bc_targets(batch_to_tensordict(batch).to(device), policy, config.clip_action_targets)
+                with autocast(device, config.precision):
+                    loss = loss_module(batch)["loss_bc"]
+                count = int((~batch[ACTION_IS_PAD_KEY]).sum())
+                total, weight = total + loss.item() * count, weight + count
+        policy.train(was_training)
+        return total / weight
+
+    return validation_loss
 
 
 def check_dataset_fits(policy: HealthConditionedVLA, dataset: Dataset) -> None:
@@ -283,7 +346,7 @@ def check_dataset_fits(policy: HealthConditionedVLA, dataset: Dataset) -> None:
         OBS_STATE: (config.state_dim,),
         ACTION: (config.head.action_dim,),
     }
-    for part in _parts(dataset):
+    for part in dataset_parts(dataset):
         shapes = part.policy_shapes
         wrong = {name: shape for name, shape in reads.items() if shapes[name] != shape}
         if wrong:
@@ -300,7 +363,7 @@ def warn_without_successes(dataset: Dataset) -> None:
     Cloning only failures teaches failing; a DAgger round's labelled rollouts may legitimately
     fail, so this warns rather than refuses. Datasets without ``meta.success`` are not checked.
     """
-    for part in _parts(dataset):
+    for part in dataset_parts(dataset):
         if META_SUCCESS in part.meta.features and not read_episode_metadata(part.root)["success"].any():
             warnings.warn(
                 f"{part.root} holds no successful episode ({part.meta.total_episodes} episodes, all failed): "
@@ -309,11 +372,9 @@ def warn_without_successes(dataset: Dataset) -> None:
             )
 
 
-def _parts(dataset: Dataset) -> list[Dataset]:
-    return dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
-
-
-def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, history) -> tuple[int, torch.Tensor | None]:
+def _resume(
+    output_dir, policy, optimizer, scheduler, config: TrainConfig, history, validation_history
+) -> tuple[int, torch.Tensor | None]:
     """Load the latest checkpoint into the given objects; returns its step and this process's RNG state.
 
     Resumed by another number of processes, rank 0 takes the saved rank 0's state and the others
@@ -321,7 +382,7 @@ def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, histo
     """
 
     def check(state: dict) -> None:
-        free = ["steps", "num_workers", "device", "precision"]
+        free = ["steps", "num_workers", "device", "precision", "validate_every", "validation_frames"]
         saved_config = TrainConfig(**state["config"])
         if all(saved_config.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
             # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.
@@ -337,6 +398,7 @@ def _resume(output_dir, policy, optimizer, scheduler, config: TrainConfig, histo
     for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
         group["lr"] = base_lr * config.learning_rate_factor(scheduler.last_epoch)  # the next step's, under this schedule
     history.extend(state["history"])
+    validation_history.extend(state.get("validation_history", []))
     world = current_world()
     rng_by_rank = state.get("rng_by_rank", [state["rng"]])
     if world.is_main:

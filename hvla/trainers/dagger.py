@@ -87,7 +87,7 @@ def fine_tune(
     if current_world().is_main:
         print(
             f"fine-tuned {result.steps} steps ({', '.join(method.trainable)}) on {len(dataset)} frames, "
-            f"final loss {result.final_loss:.4f}"
+            f"{result.losses()}"
         )
     return result
 
