@@ -88,6 +88,8 @@ def main(config: BCFinetuneConfig) -> None:
     if not world.is_main:
         return
     print(f"the health-conditioned model: {result.model_dir}")
+    if not config.eval.enabled:
+        return
 
     # A fresh evaluation for this model; the frozen base's episodes come from its cache.
     evaluation = config.eval
