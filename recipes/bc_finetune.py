@@ -15,7 +15,8 @@ It (1) takes the base checkpoint (``--base``, default the one shipped in ``check
 (2) records the fine-tuning data with the health-aware expert unless ``--data.path`` is given
 (cached under ``outputs/data``, one directory per plan, expert version and, for
 ``--data.policy_first``, base): every joint x paper weakness level x task plus healthy episodes,
-successful ones only, from the training init states, (3) adds a zero-initialised Health Projector
+successful ones only, from the training init states (and, with ``--data.healthy_replay_per_task``,
+the base's healthy demonstrations to replay beside them), (3) adds a zero-initialised Health Projector
 (and, by the default method, the health-gated residual) to the frozen base and trains the
 method's parameter groups with L1 chunk BC, resumable from its checkpoints, (4) runs the DAgger
 rounds (``hvla.trainers.dagger``) in ``<output>/dagger_round_<i>``, and (5) evaluates base vs
@@ -41,7 +42,7 @@ from hvla.agents.episodes import ExpertEpisodes, PolicyFirstEpisodes
 from hvla.configs import parse_config
 from hvla.configs.bc_finetune import BCFinetuneConfig
 from hvla.data import open_training_dataset
-from hvla.data.caching import base_evaluation_dir, finetune_data_root
+from hvla.data.caching import base_evaluation_dir, finetune_data_root, healthy_data_root
 from hvla.data.collection import ensure_dataset
 from hvla.distributed import main_process_first, process_group
 from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
@@ -80,11 +81,15 @@ def main(config: BCFinetuneConfig) -> None:
                 workers=config.workers,
             )
             dataset = open_training_dataset(data, features=config.data.features)
+            replay = [open_training_dataset(ensure_dataset(
+                healthy_data_root(config.data.healthy_replay_per_task, 0, 0.0), config.data.replay_plan(), ExpertEpisodes(),
+                workers=config.workers,
+            ))] if config.data.healthy_replay_per_task else []
         if world.is_main:
             print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
-        result = fine_tune(config.base, [dataset], method, config.train, config.output, config.logger)
+        result = fine_tune(config.base, [dataset, *replay], method, config.train, config.output, config.logger)
         result = dagger(config.base, dataset, config.data.clean_plan(), result, method, config.dagger, config.train,
-                        config.output, config.workers, config.logger)
+                        config.output, config.workers, config.logger, replay=replay)
     if not world.is_main:
         return
     print(f"the health-conditioned model: {result.model_dir}")

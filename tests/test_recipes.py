@@ -57,6 +57,17 @@ def test_bc_finetune_broad_health_preset_adds_random_episodes_over_healths_whole
     assert len(config.data.plan()) == len(BCFinetuneConfig().data.plan()) + 1500
 
 
+def test_bc_finetune_healthy_replay_is_the_bases_healthy_plan_from_the_training_split():
+    assert BCFinetuneConfig().data.replay_plan() == []
+    replay = parse_config(BCFinetuneConfig, ["--data.healthy_replay_per_task", "30"]).data.replay_plan()
+    assert len(replay) == 300 and all(min(spec.health) == 1.0 and spec.onset_step is None for spec in replay)
+    assert {spec.init_state_id for spec in replay} == set(range(30))
+    with pytest.raises(SystemExit, match="healthy_replay_per_task"):
+        parse_config(BCFinetuneConfig, ["--data.healthy_replay_per_task", "31"])  # init state 30 is an evaluation one
+    with pytest.raises(SystemExit, match="healthy_replay_per_task must be >= 0"):
+        parse_config(BCFinetuneConfig, ["--data.healthy_replay_per_task", "-1"])
+
+
 def test_flags_override_a_preset_field_by_field():
     config = parse_config(BCFinetuneConfig, [
         "--config_path", str(PRESETS / "bc_finetune/paper.yaml"), "--method.healthy_anchored", "true",

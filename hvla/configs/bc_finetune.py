@@ -42,6 +42,9 @@ class FinetuneDataConfig:
     health: RandomPlanHealth = field(default_factory=RandomPlanHealth)
     # The random episodes' seed (tasks, init states and health draws).
     random_seed: int = 0
+    # Healthy demonstrations per task (init states 0..: the base's pretraining plan, cached as pretrain.py caches it)
+    # replayed in every training run and DAgger round, so a trained head keeps the healthy arm the base had (0: none).
+    healthy_replay_per_task: int = 0
 
     def __post_init__(self) -> None:
         require(self.path is not None or self.features == FeatureMap(),
@@ -56,9 +59,16 @@ class FinetuneDataConfig:
         check_init_states([s.init_state_id for s in grid_plan(self.episodes_per_cell)], "train", "--data.episodes_per_cell")
         check_init_states([s.init_state_id for s in self._healthy_plan()], "train", "--data.healthy_per_task")
         require(self.random_episodes >= 0, f"--data.random_episodes must be >= 0, got {self.random_episodes}")
+        require(self.healthy_replay_per_task >= 0,
+                f"--data.healthy_replay_per_task must be >= 0, got {self.healthy_replay_per_task}")
+        check_init_states([s.init_state_id for s in self.replay_plan()], "train", "--data.healthy_replay_per_task")
 
     def _healthy_plan(self) -> list[EpisodeSpec]:
         return healthy_plan(self.healthy_per_task, first_init_state=20)
+
+    def replay_plan(self) -> list[EpisodeSpec]:
+        """The healthy demonstrations replayed beside the fine-tuning data."""
+        return healthy_plan(self.healthy_replay_per_task)
 
     def random_specs(self) -> list[EpisodeSpec]:
         """The random episodes, from the training split."""

@@ -103,10 +103,14 @@ def dagger(
     output: Path,
     workers: int = 1,
     logger_type: str = "csv",
+    replay: Sequence[TrainingDataset] = (),
 ) -> TrainResult:
-    """``config.rounds`` DAgger rounds after ``first`` (the model trained on ``data`` alone); returns the last."""
+    """``config.rounds`` DAgger rounds after ``first`` (the model trained on ``data`` and ``replay``); returns the last.
+
+    Every round trains on ``data``, the ``replay`` datasets (e.g. healthy demonstrations) and all rounds' rollouts.
+    """
     base_model = HealthConditionedVLA.from_pretrained(base)
-    datasets = [data]
+    datasets = [data, *replay]
     result = first
     for round_index in range(1, config.rounds + 1):
         on_device = {"device": train_config.device, "precision": train_config.precision}  # the driving model's inference
