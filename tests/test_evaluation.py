@@ -28,10 +28,13 @@ from hvla.evaluation import (
     make_executor,
     mcnemar_exact_p,
     onset_conditions,
+    paired_by_suite,
     paired_differences,
     paper_conditions,
     per_joint_table,
     read_records,
+    record_suites,
+    suites_table,
     to_latex,
     to_markdown,
     wilson_interval,
@@ -238,6 +241,51 @@ def test_a_report_without_paper_cells_writes_only_the_conditions_table(tiny_run,
     written = {path.name for path in write_report(onset, tmp_path, ["expert-aware", "tiny"], levels=[0.5], joints=[3])}
     assert "conditions.md" in written and "| J3-w0.5-at60 |" in (tmp_path / "tables" / "conditions.md").read_text()
     assert not {"comparison.md", "per_task.md", "per_joint_tiny.md"} & written
+
+
+def _suite_records() -> pd.DataFrame:
+    """Two models, 4 episodes on each of healthy, a paper level, a level between, a joint pair and an onset."""
+    conditions = {  # name: (num_degraded, weakness, onset_step, successes of a, successes of b)
+        "healthy": (0, 1.0, None, 4, 4), "J1-w0.5": (1, 0.5, None, 1, 3), "J1-w0.6": (1, 0.6, None, 0, 4),
+        "J0-w0.5+J1-w0.5": (2, 0.5, None, 2, 2), "J1-w0.5-at60": (1, 0.5, 60, 1, 2),
+    }
+    rows = [
+        {"model": model, "agent_id": model, "task": 0, "condition": name, "joint": 1, "num_degraded": degraded,
+         "weakness": weakness, "onset_step": onset, "episode": k, "success": k < wins}
+        for name, (degraded, weakness, onset, wins_a, wins_b) in conditions.items()
+        for model, wins in (("a", wins_a), ("b", wins_b))
+        for k in range(4)
+    ]
+    return pd.DataFrame(rows).astype({"onset_step": "Int64"})
+
+
+def test_suites_pool_their_conditions_and_pair_their_episodes():
+    records = _suite_records()
+    suites = record_suites(records, levels=[0.3, 0.5])
+    assert dict(zip(records["condition"], suites, strict=True)) == {
+        "healthy": "healthy", "J1-w0.5": "paper", "J1-w0.6": "between", "J0-w0.5+J1-w0.5": "multi", "J1-w0.5-at60": "onset",
+    }
+    table = suites_table(records, ["a", "b"], levels=[0.3, 0.5])
+    assert [row.labels[0] for row in table.blocks[0]] == [
+        "paper (1 conditions)", "between (1 conditions)", "multi (1 conditions)", "onset (1 conditions)",
+        "healthy (1 conditions)",
+    ]
+    assert (table.cell(["between (1 conditions)"], "b").successes, table.cell(["onset (1 conditions)"], "a").successes) == (4, 1)
+    paired = paired_by_suite(records, "b", "a", suites).set_index("condition")
+    assert paired.loc["between", ["pairs", "only_model", "only_baseline"]].tolist() == [4, 4, 0]
+    assert paired.loc[DEGRADED_POOL, ["pairs", "model_successes", "baseline_successes"]].tolist() == [16, 11, 4]
+
+
+def test_report_writes_the_suites_table_when_several_suites_were_played(tiny_run, tmp_path):
+    out, _ = tiny_run
+    records = read_records(out / RECORDS_FILE)
+    elbow = records[records["condition"] == "J3-w0.5"]
+    onset = elbow.assign(condition="J3-w0.5-at60", onset_step=60)
+    written = {path.name for path in write_report(pd.concat([records, onset], ignore_index=True), tmp_path, ["expert-aware", "tiny"], [0.5], [3])}
+    assert {"suites.md", "paired_suites_tiny_vs_expert-aware.csv"} <= written
+    assert "| onset (1 conditions) |" in (tmp_path / "tables" / "suites.md").read_text()
+    written = {path.name for path in write_report(records, tmp_path / "paper_only", ["expert-aware", "tiny"], [0.5], [3])}
+    assert "suites.md" not in written  # one suite of degradations: its tables say it all
 
 
 def test_report_draws_heatmaps_and_films_the_chosen_cells(tiny_run):

@@ -31,13 +31,15 @@ from hvla.evaluation.records import (
     record_agents,
 )
 from hvla.evaluation.runner import EvalJob, run_job
-from hvla.evaluation.stats import cell_summary, paired_differences
+from hvla.evaluation.stats import cell_summary, paired_by_suite, paired_differences
 from hvla.evaluation.tables import (
     Table,
     comparison_table,
     conditions_table,
     per_joint_table,
     per_task_table,
+    record_suites,
+    suites_table,
     to_latex,
     to_markdown,
 )
@@ -223,6 +225,13 @@ def write_report(
     others = [c for c in conditions if c not in paper]
     if others:
         written += _write_table(conditions_table(records, models, others), tables, "conditions", agents)
+    suites = record_suites(records, levels)
+    if suites[suites != "healthy"].nunique() > 1:  # more than one suite of degradations: each one pooled
+        written += _write_table(suites_table(records, models, levels), tables, "suites", agents)
+        for model in models[1:]:
+            path = tables / f"paired_suites_{model}_vs_{models[0]}.csv"
+            paired_by_suite(records, model, models[0], suites).to_csv(path, index=False)
+            written.append(path)
 
     summary = pd.concat(
         [

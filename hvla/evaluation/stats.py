@@ -95,6 +95,13 @@ def paired_differences(
     return pd.DataFrame(rows)
 
 
+def paired_by_suite(records: pd.DataFrame, model: str, baseline: str, suites: pd.Series) -> pd.DataFrame:
+    """:func:`paired_differences` pooled per suite (``suites``: one per record, e.g. from
+    :func:`hvla.evaluation.tables.record_suites`), a row per suite and the pool of all but ``"healthy"``."""
+    relabelled = records.assign(episode=records["condition"] + "#" + records["episode"].astype(str), condition=suites)
+    return paired_differences(relabelled, model, baseline, healthy="healthy")
+
+
 def differences_beyond_noise(paired: pd.DataFrame, alpha: float = 0.05) -> str:
     """The cells of :func:`paired_differences` where the model is better or worse than the baseline at
     p < ``alpha``, and the pooled degraded grid, one line each."""

@@ -4,7 +4,8 @@
 - :func:`comparison_table` (Table 2): joint x model x weakness, bold where a model beats the baseline;
 - :func:`per_task_table` (Table 3): task x model, healthy then joint x weakness; columns where
   every model scores 0 on every task are omitted (and named in the caption), as in the paper;
-- :func:`conditions_table`: any other conditions (multi-joint, onset, other levels), pooled over tasks.
+- :func:`conditions_table`: any other conditions (multi-joint, onset, other levels), pooled over tasks;
+- :func:`suites_table`: each suite (paper levels, levels between, joint pairs, onsets, healthy) pooled.
 
 Rates are in percent; ``show_ci`` adds the 95% Wilson interval. An average pools the row's
 episodes (the mean of its rates when cells have equal counts, as in the paper).
@@ -13,8 +14,10 @@ episodes (the mean of its rates when cells have equal counts, as in the paper).
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import pandas as pd
 
+from hvla.envs.health_transforms import PAPER_WEAKNESS_LEVELS
 from hvla.evaluation.grid import Condition
 from hvla.evaluation.stats import Cell
 from hvla.health import JOINT_NAMES, NUM_JOINTS
@@ -285,6 +288,42 @@ def conditions_table(records: pd.DataFrame, models: Sequence[str], conditions: S
         caption="Success rate (%) per condition, pooled over tasks, 95% Wilson intervals",
         label="tab:conditions",
         stub=["Condition"],
+        columns=list(models),
+        blocks=[rows],
+    )
+
+
+#: The suites :func:`record_suites` tells apart, in the order tables list them.
+SUITE_ORDER: tuple[str, ...] = ("paper", "between", "multi", "onset", "healthy")
+
+
+def record_suites(records: pd.DataFrame, levels: Sequence[float] = PAPER_WEAKNESS_LEVELS) -> pd.Series:
+    """The suite of each record: ``healthy``, ``onset`` (a failure mid-episode), ``multi`` (several weak
+    joints), ``paper`` (one joint at one of ``levels``) or ``between`` (one joint at another level)."""
+    at_level = np.isclose(records["weakness"].to_numpy(float)[:, None], np.asarray(levels, float)[None, :]).any(axis=1)
+    suite = np.select(
+        [records["onset_step"].notna(), records["num_degraded"] == 0, records["num_degraded"] > 1, at_level],
+        ["onset", "healthy", "multi", "paper"],
+        default="between",
+    )
+    return pd.Series(suite, index=records.index, name="suite")
+
+
+def suites_table(records: pd.DataFrame, models: Sequence[str], levels: Sequence[float] = PAPER_WEAKNESS_LEVELS) -> Table:
+    """Each suite present (rows) x models, pooled over its conditions and the tasks; bold where a model beats ``models[0]``."""
+    _check_models(records, models)
+    cells = _Cells(records)
+    suites = record_suites(records, levels)
+    rows = []
+    for suite in (s for s in SUITE_ORDER if (suites == s).any()):
+        conditions = set(records.loc[suites == suite, "condition"])
+        row = [cells.get(model, conditions) for model in models]
+        label = f"{suite} ({len(conditions)} conditions)"
+        rows.append(Row([label], row, [i > 0 and _beats(c, row[0]) for i, c in enumerate(row)]))
+    return Table(
+        caption="Success rate (%) per suite, pooled over its conditions and the tasks, 95% Wilson intervals",
+        label="tab:suites",
+        stub=["Suite"],
         columns=list(models),
         blocks=[rows],
     )
