@@ -30,7 +30,7 @@ def _fake_checkpoint(directory: Path, use_health: bool) -> Path:
 FLAG_MATRIX = [
     (BCFinetuneConfig, ["--eval.joints", "[9]"], "--eval.joints"),
     (BCFinetuneConfig, ["--eval.workers", "0"], "--eval.workers"),
-    (BCFinetuneConfig, ["--eval.episodes_per_cell", "0"], "--eval.episodes_per_cell"),
+    (BCFinetuneConfig, ["--eval.episodes_per_cell", "-1"], "--eval.episodes_per_cell"),
     (BCFinetuneConfig, ["--eval.execute_steps", "0"], "--eval.execute_steps"),
     (BCFinetuneConfig, ["--eval.episodes_per_cell", "21"], "--eval.first_init_state with --eval.episodes_per_cell"),
     (BCFinetuneConfig, ["--eval.first_init_state", "20"], "--eval.first_init_state with --eval.episodes_per_cell"),

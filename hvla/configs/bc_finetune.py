@@ -119,6 +119,5 @@ class BCFinetuneConfig:
     logger: str = "csv"
 
     def __post_init__(self) -> None:
-        require(self.eval.episodes_per_cell >= 1, f"--eval.episodes_per_cell must be >= 1, got {self.eval.episodes_per_cell}")
         require(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
         require(self.threads >= 1, f"--threads must be >= 1, got {self.threads}")
