@@ -250,6 +250,7 @@ def train(
         torch.set_rng_state(rng_state)
     if validate is not None and step == 0:
         validation_history.append((0, validate()))
+        logger.log_scalar("loss_bc_validation", validation_history[-1][1], step=0)
     policy.train()
     progress = tqdm(total=config.steps, initial=step, desc="training", unit="step", disable=not world.is_main)
     running, micro_done = 0.0, 0
