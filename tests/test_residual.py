@@ -101,9 +101,9 @@ def test_batched_episode_starts_and_privileged_state_per_row():
     assert again[PRIVILEGED_STATE_KEY][0, -1] == 0
 
 
-def _bandit_batch(actor: ResidualActor, rows: int, target: torch.Tensor, explore: bool = True) -> TensorDict:
-    """One-step episodes whose reward is -|executed action - target|^2: the residual must learn a constant shift."""
-    observation = {
+def residual_observation(rows: int) -> dict:
+    """What the residual actor and critic read, for ``rows`` arms at rest with every joint at w = 0.5."""
+    return {
         STATE_KEY: torch.zeros(rows, STATE_DIM),
         JOINT_POS_KEY: torch.zeros(rows, 7),
         JOINT_VEL_KEY: torch.zeros(rows, 7),
@@ -111,6 +111,11 @@ def _bandit_batch(actor: ResidualActor, rows: int, target: torch.Tensor, explore
         PRIVILEGED_STATE_KEY: torch.zeros(rows, PRIVILEGED_STATE_DIM),
         "task_id": torch.zeros(rows, dtype=torch.long),
     }
+
+
+def _bandit_batch(actor: ResidualActor, rows: int, target: torch.Tensor, explore: bool = True) -> TensorDict:
+    """One-step episodes whose reward is -|executed action - target|^2: the residual must learn a constant shift."""
+    observation = residual_observation(rows)
     batch = TensorDict(
         {**observation, BASE_ACTION_KEY: torch.zeros(rows, ACTION_DIM), CHUNK_STEP_KEY: torch.zeros(rows, dtype=torch.long)},
         batch_size=[rows],

@@ -6,12 +6,12 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from test_residual import residual_observation
 from test_rl import _policy
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from hvla.configs.rl_refine import RLRefineConfig
-from hvla.envs.refine import PRIVILEGED_STATE_DIM, PRIVILEGED_STATE_KEY
-from hvla.keys import ACTION_DIM, ACTION_KEY, HEALTH_KEY, JOINT_POS_KEY, JOINT_VEL_KEY, STATE_DIM, STATE_KEY
+from hvla.keys import ACTION_DIM, ACTION_KEY, HEALTH_KEY
 from hvla.modules.residual import (
     BASE_ACTION_KEY,
     CHUNK_STEP_KEY,
@@ -28,22 +28,11 @@ from hvla.trainers.residual_sac import ResidualSAC, ResidualSACConfig, train_res
 from hvla.trainers.residual_transitions import TRANSITION_KEYS, ResidualTransitions, record_prior_transitions
 
 
-def _observation(rows: int) -> dict:
-    return {
-        STATE_KEY: torch.zeros(rows, STATE_DIM),
-        JOINT_POS_KEY: torch.zeros(rows, 7),
-        JOINT_VEL_KEY: torch.zeros(rows, 7),
-        HEALTH_KEY: torch.full((rows, 7), 0.5),
-        PRIVILEGED_STATE_KEY: torch.zeros(rows, PRIVILEGED_STATE_DIM),
-        "task_id": torch.zeros(rows, dtype=torch.long),
-    }
-
-
 def _stream_batch(first_step: int, rows: int = 2, steps: int = 3) -> TensorDict:
     """A [rows, steps] collector-like batch whose base action and step index count the steps from ``first_step``."""
     count = torch.arange(first_step, first_step + steps).expand(rows, steps)
     plan = {BASE_ACTION_KEY: count.unsqueeze(-1).float().expand(rows, steps, ACTION_DIM), CHUNK_STEP_KEY: count % 8}
-    observation = {key: value.unsqueeze(1).expand(rows, steps, *value.shape[1:]) for key, value in _observation(rows).items()}
+    observation = {key: value.unsqueeze(1).expand(rows, steps, *value.shape[1:]) for key, value in residual_observation(rows).items()}
     done = (count == 4).unsqueeze(-1)
     flags = {"reward": done.float(), "done": done, "terminated": torch.zeros_like(done), "success": done}
     return TensorDict(
@@ -79,7 +68,7 @@ def test_expert_prior_transitions_are_residual_actions_the_env_executed():
 
 def _bandit(actor: ResidualActor, rows: int, target: torch.Tensor, sample: torch.Tensor | None = None) -> TensorDict:
     """One-step episodes with reward -|executed action - target|^2; u drawn from ``actor`` unless given."""
-    observation = _observation(rows)
+    observation = residual_observation(rows)
     batch = TensorDict(
         {**observation, BASE_ACTION_KEY: torch.zeros(rows, ACTION_DIM), CHUNK_STEP_KEY: torch.zeros(rows, dtype=torch.long)},
         batch_size=[rows],
