@@ -98,6 +98,8 @@ def paired_differences(
 def paired_by_suite(records: pd.DataFrame, model: str, baseline: str, suites: pd.Series) -> pd.DataFrame:
     """:func:`paired_differences` pooled per suite (``suites``: one per record, e.g. from
     :func:`hvla.evaluation.tables.record_suites`), a row per suite and the pool of all but ``"healthy"``."""
+    # Pairs are keyed by (task, condition, episode): the suite takes the condition's place, and the episode key keeps
+    # the condition so that each suite's episodes stay distinct.
     relabelled = records.assign(episode=records["condition"] + "#" + records["episode"].astype(str), condition=suites)
     return paired_differences(relabelled, model, baseline, healthy="healthy")
 

@@ -11,7 +11,7 @@ Rates are in percent; ``show_ci`` adds the 95% Wilson interval. An average pools
 episodes (the mean of its rates when cells have equal counts, as in the paper).
 """
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -177,6 +177,15 @@ def _model_rows(stub: list[str], models: Sequence[str], grid: list[list[Cell | N
     ]
 
 
+def _pooled_rows(cells: "_Cells", models: Sequence[str], groups: Sequence[tuple[str, Collection[str]]]) -> list[Row]:
+    """One row per (label, conditions): each model pooled over those conditions and the tasks, bold where it beats ``models[0]``."""
+    rows = []
+    for label, conditions in groups:
+        row = [cells.get(model, conditions) for model in models]
+        rows.append(Row([label], row, [i > 0 and _beats(c, row[0]) for i, c in enumerate(row)]))
+    return rows
+
+
 def _check_models(records: pd.DataFrame, models: Sequence[str]) -> None:
     """Every model has records, of one agent only (two agents under one name never share a row)."""
     missing = sorted(set(models) - set(records["model"]))
@@ -279,11 +288,7 @@ def per_task_table(
 def conditions_table(records: pd.DataFrame, models: Sequence[str], conditions: Sequence[str]) -> Table:
     """Any conditions (rows) x models, pooled over tasks; bold where a model beats ``models[0]``."""
     _check_models(records, models)
-    cells = _Cells(records)
-    rows = []
-    for condition in conditions:
-        row = [cells.get(model, [condition]) for model in models]
-        rows.append(Row([condition], row, [i > 0 and _beats(c, row[0]) for i, c in enumerate(row)]))
+    rows = _pooled_rows(_Cells(records), models, [(condition, [condition]) for condition in conditions])
     return Table(
         caption="Success rate (%) per condition, pooled over tasks, 95% Wilson intervals",
         label="tab:conditions",
@@ -312,14 +317,10 @@ def record_suites(records: pd.DataFrame, levels: Sequence[float] = PAPER_WEAKNES
 def suites_table(records: pd.DataFrame, models: Sequence[str], levels: Sequence[float] = PAPER_WEAKNESS_LEVELS) -> Table:
     """Each suite present (rows) x models, pooled over its conditions and the tasks; bold where a model beats ``models[0]``."""
     _check_models(records, models)
-    cells = _Cells(records)
     suites = record_suites(records, levels)
-    rows = []
-    for suite in (s for s in SUITE_ORDER if (suites == s).any()):
-        conditions = set(records.loc[suites == suite, "condition"])
-        row = [cells.get(model, conditions) for model in models]
-        label = f"{suite} ({len(conditions)} conditions)"
-        rows.append(Row([label], row, [i > 0 and _beats(c, row[0]) for i, c in enumerate(row)]))
+    groups = [set(records.loc[suites == suite, "condition"]) for suite in SUITE_ORDER]
+    labelled = [(f"{suite} ({len(group)} conditions)", group) for suite, group in zip(SUITE_ORDER, groups, strict=True) if group]
+    rows = _pooled_rows(_Cells(records), models, labelled)
     return Table(
         caption="Success rate (%) per suite, pooled over its conditions and the tasks, 95% Wilson intervals",
         label="tab:suites",
