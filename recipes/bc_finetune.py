@@ -5,6 +5,7 @@
     python recipes/bc_finetune.py --config_path recipes/configs/bc_finetune/paper.yaml \\
         --train "include recipes/configs/train/paper.yaml"      # ... with the paper's optimiser settings (15K steps)
     python recipes/bc_finetune.py --data.path DATASET --base CHECKPOINT --output outputs/finetune_x
+    python recipes/bc_finetune.py --data.extra_paths "[DATASET_2, DATASET_3]"   # more data beside the recorded plan
     python recipes/bc_finetune.py --dagger.rounds 0       # the default method without its DAgger rounds
     python recipes/bc_finetune.py --data.execution_noise 0.3   # record the data with DART noise as well
     python recipes/bc_finetune.py --dagger.policy_first true   # DAgger labels only where the model fails alone
@@ -16,7 +17,7 @@ It (1) takes the base checkpoint (``--base``, default the one shipped in ``check
 (cached under ``outputs/data``, one directory per plan, expert version and, for
 ``--data.policy_first``, base): every joint x paper weakness level x task plus healthy episodes,
 successful ones only, from the training init states (and, with ``--data.healthy_replay_per_task``,
-the base's healthy demonstrations to replay beside them), (3) adds a zero-initialised Health Projector
+the base's healthy demonstrations to replay beside them; ``--data.extra_paths`` adds datasets of your own), (3) adds a zero-initialised Health Projector
 (and, by the default method, the health-gated residual) to the frozen base and trains the
 method's parameter groups with L1 chunk BC, resumable from its checkpoints, (4) runs the DAgger
 rounds (``hvla.trainers.dagger``) in ``<output>/dagger_round_<i>``, and (5) evaluates base vs
@@ -81,10 +82,12 @@ def main(config: BCFinetuneConfig) -> None:
                 workers=config.workers,
             )
             dataset = open_training_dataset(data, features=config.data.features)
-            replay = [open_training_dataset(ensure_dataset(
-                healthy_data_root(config.data.healthy_replay_per_task, 0, 0.0), config.data.replay_plan(), ExpertEpisodes(),
-                workers=config.workers,
-            ))] if config.data.healthy_replay_per_task else []
+            replay = [open_training_dataset(path, features=config.data.features) for path in config.data.extra_paths]
+            if config.data.healthy_replay_per_task:
+                replay.append(open_training_dataset(ensure_dataset(
+                    healthy_data_root(config.data.healthy_replay_per_task, 0, 0.0), config.data.replay_plan(), ExpertEpisodes(),
+                    workers=config.workers,
+                )))
         if world.is_main:
             print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
         result = fine_tune(config.base, [dataset, *replay], method, config.train, config.output, config.logger)

@@ -68,6 +68,15 @@ def test_bc_finetune_healthy_replay_is_the_bases_healthy_plan_from_the_training_
         parse_config(BCFinetuneConfig, ["--data.healthy_replay_per_task", "-1"])
 
 
+def test_bc_finetune_extra_datasets_must_exist_before_anything_records(tmp_path: Path):
+    dataset = tmp_path / "broad_seed2"
+    (dataset / "meta").mkdir(parents=True)
+    (dataset / "meta" / "info.json").write_text("{}")
+    assert parse_config(BCFinetuneConfig, ["--data.extra_paths", f"[{dataset}]"]).data.extra_paths == (dataset,)
+    with pytest.raises(SystemExit, match=f"--data.extra_paths: no LeRobot dataset at {tmp_path / 'missing'}"):
+        parse_config(BCFinetuneConfig, ["--data.extra_paths", f"[{dataset}, {tmp_path / 'missing'}]"])
+
+
 def test_flags_override_a_preset_field_by_field():
     config = parse_config(BCFinetuneConfig, [
         "--config_path", str(PRESETS / "bc_finetune/paper.yaml"), "--method.healthy_anchored", "true",

@@ -26,6 +26,9 @@ class FinetuneDataConfig:
 
     # A LeRobot fine-tuning dataset (null: record the plan below).
     path: Path | None = None
+    # More LeRobot datasets trained on beside it, in the first training and in every DAgger round (read with
+    # --data.features), e.g. the random plan recorded once more with another seed by recipes/collect.py.
+    extra_paths: tuple[Path, ...] = ()
     # How the dataset at --data.path reads if hvla did not record it (preset: recipes/configs/features/libero.yaml).
     features: FeatureMap = field(default_factory=FeatureMap)
     # When recording: episodes per task x joint x paper weakness level (init states 0..).
@@ -49,6 +52,9 @@ class FinetuneDataConfig:
     def __post_init__(self) -> None:
         require(self.path is not None or self.features == FeatureMap(),
                 "--data.features maps a dataset given with --data.path; the data recorded without it is hvla's own")
+        self.extra_paths = tuple(Path(path) for path in self.extra_paths)
+        for path in self.extra_paths:
+            require((path / "meta" / "info.json").is_file(), f"--data.extra_paths: no LeRobot dataset at {path} (no meta/info.json)")
         require(self.episodes_per_cell >= 1, f"--data.episodes_per_cell must be >= 1, got {self.episodes_per_cell}")
         require(self.healthy_per_task >= 0, f"--data.healthy_per_task must be >= 0, got {self.healthy_per_task}")
         require(0.0 <= self.execution_noise <= 1.0, f"--data.execution_noise must lie in [0, 1], got {self.execution_noise}")
