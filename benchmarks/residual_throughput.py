@@ -1,14 +1,15 @@
 """Env steps/s of residual-PPO collection: the residual alone between chunk starts, and the whole pipeline.
 
-    python benchmarks/residual_throughput.py --num_envs 16 --steps 256
+    python benchmarks/residual_throughput.py --num_envs "16,64" --steps 256
 
-Two numbers, on one thread, through TorchRL's ``Collector`` on one batched env
-(``hvla.envs.refine.make_residual_env``):
+Numbers on one thread, through TorchRL's ``Collector`` on one batched env, for each ``--num_envs``:
 
 - *residual alone*: the residual's MLP acting on the batched arms with no camera (what runs
-  between chunk starts: the chunk policy's plan is fixed, nothing renders);
+  between chunk starts: the chunk policy's plan is fixed, nothing renders), once with the env's
+  language instruction carried through every step (a plain ``DegradedArmEnv``) and once without
+  it, as ``hvla.envs.refine.make_residual_env`` steps;
 - *with the chunk policy*: the shipped checkpoint plans from two rendered cameras at each row's
-  chunk starts, the residual acts at every step (what training collects).
+  chunk starts, the residual acts at every step (what training collects, ``make_residual_env``).
 """
 
 import argparse
@@ -17,7 +18,7 @@ import time
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs import Compose, ExcludeTransform, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 import hvla  # noqa: F401  (headless rendering)
@@ -25,9 +26,15 @@ from hvla.configs.rl_refine import BC_CHECKPOINT
 from hvla.envs import DegradedArmEnv
 from hvla.envs.health_transforms import HealthDistribution
 from hvla.envs.refine import make_residual_env
-from hvla.keys import ACTION_DIM
-from hvla.modules import ChunkedPolicy, HealthConditionedVLA
-from hvla.modules.residual import BASE_ACTION_KEY, CHUNK_STEP_KEY, ResidualActor, make_residual_policy
+from hvla.keys import ACTION_DIM, INSTRUCTION_KEY
+from hvla.modules import HealthConditionedVLA
+from hvla.modules.residual import (
+    BASE_ACTION_KEY,
+    CHUNK_STEP_KEY,
+    ResidualActor,
+    make_residual_policy,
+    residual_chunk_policy,
+)
 
 
 class FixedPlan(torch.nn.Module):
@@ -52,27 +59,23 @@ def steps_per_second(env, policy, num_envs: int, steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--num_envs", type=int, default=16)
+    parser.add_argument("--num_envs", default="16", help="comma-separated arm counts, e.g. 16,64")
     parser.add_argument("--steps", type=int, default=256, help="steps per arm measured")
     args = parser.parse_args()
     torch.set_num_threads(1)
     actor = ResidualActor()
-
     plan = TensorDictModule(FixedPlan(), in_keys=[("observation", "health")], out_keys=[BASE_ACTION_KEY, CHUNK_STEP_KEY])
-    env = TransformedEnv(DegradedArmEnv(num_envs=args.num_envs, cameras=()), InitTracker())
-    alone = steps_per_second(env, make_residual_policy(plan, actor, explore=True), args.num_envs, args.steps)
-    print(f"residual alone (no rendering), {args.num_envs} arms: {alone:.0f} env steps/s")
-
+    fixed_plan = make_residual_policy(plan, actor, explore=True)
     policy = HealthConditionedVLA.from_pretrained(BC_CHECKPOINT).eval()
-    env = make_residual_env(
-        args.num_envs,
-        HealthDistribution(num_degraded=(1, 2), weakness=(0.2, 0.95), continuous=True),
-        policy.config.backbone.image_size,
-        (0,),
-    )
-    chunks = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
-    full = steps_per_second(env, make_residual_policy(chunks, actor, explore=True), args.num_envs, args.steps)
-    print(f"with the chunk policy (2 cameras rendered at chunk starts), {args.num_envs} arms: {full:.0f} env steps/s")
+    health = HealthDistribution(num_degraded=(1, 2), weakness=(0.2, 0.95), continuous=True)
+    for num_envs in (int(count) for count in args.num_envs.split(",")):
+        for carried, transforms in (("carried", InitTracker()), ("left out", Compose(ExcludeTransform(INSTRUCTION_KEY), InitTracker()))):
+            env = TransformedEnv(DegradedArmEnv(num_envs=num_envs, cameras=()), transforms)
+            rate = steps_per_second(env, fixed_plan, num_envs, args.steps)
+            print(f"residual alone (no rendering), instruction {carried}, {num_envs} arms: {rate:.0f} env steps/s")
+        env = make_residual_env(num_envs, health, policy.config.backbone.image_size, (0,))
+        rate = steps_per_second(env, make_residual_policy(residual_chunk_policy(policy), actor, explore=True), num_envs, args.steps)
+        print(f"with the chunk policy (2 cameras rendered at chunk starts), {num_envs} arms: {rate:.0f} env steps/s")
 
 
 if __name__ == "__main__":

@@ -7,14 +7,25 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from test_rl import IMAGE, _policy
 from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from hvla.envs import DegradedArmEnv, RandomHealth
 from hvla.envs.refine import PRIVILEGED_STATE_DIM, PRIVILEGED_STATE_KEY, EpisodeStarts, PrivilegedState, make_residual_env
-from hvla.envs.tasks import TRAIN_INIT_STATES
-from hvla.keys import ACTION_DIM, ACTION_KEY, HEALTH_KEY, JOINT_POS_KEY, JOINT_VEL_KEY, STATE_DIM, STATE_KEY
+from hvla.envs.tasks import TASKS, TRAIN_INIT_STATES
+from hvla.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_DIM,
+    ACTION_KEY,
+    HEALTH_KEY,
+    INSTRUCTION_KEY,
+    JOINT_POS_KEY,
+    JOINT_VEL_KEY,
+    STATE_DIM,
+    STATE_KEY,
+)
 from hvla.modules import ChunkedPolicy
 from hvla.modules.residual import (
     BASE_ACTION_KEY,
@@ -29,9 +40,11 @@ from hvla.modules.residual import (
     ResidualActor,
     ResidualCritic,
     ResidualSpec,
+    TaskInstruction,
     load_residual,
     make_residual_actor,
     make_residual_policy,
+    residual_chunk_policy,
     save_residual,
 )
 from hvla.trainers.checkpointing import latest_checkpoint
@@ -202,6 +215,25 @@ def test_residual_env_renders_only_at_chunk_starts():
     rollout = env.rollout(6, break_when_any_done=False)
     frames = rollout["next", "observation", "image", "agentview"][0]
     assert torch.equal(frames[0], frames[2]) and not np.array_equal(frames[2].numpy(), frames[3].numpy())
+
+
+def test_residual_env_carries_no_instruction_and_its_chunk_policy_reads_it_from_the_task():
+    env = make_residual_env(3, RandomHealth(num_degraded=1).distribution, IMAGE, (0,), max_episode_steps=30)
+    reset = env.reset()
+    assert INSTRUCTION_KEY not in reset.keys() and INSTRUCTION_KEY not in env.observation_spec.keys()
+    seen = []
+
+    def plan(task_id, texts):
+        seen.append((task_id.tolist(), texts))
+        return torch.zeros(*task_id.shape, 8, ACTION_DIM)
+
+    chunks = residual_chunk_policy(TensorDictModule(plan, in_keys=["task_id", INSTRUCTION_KEY], out_keys=[ACTION_CHUNK_KEY]))
+    out = chunks(reset)
+    assert INSTRUCTION_KEY not in out.keys() and out[BASE_ACTION_KEY].shape == (3, ACTION_DIM)
+    tasks, texts = seen[0]
+    assert ([texts] * 3 if isinstance(texts, str) else list(texts)) == [TASKS[task].instruction for task in tasks]
+    with pytest.raises(ValueError, match=r"task_id \[10\] has no instruction"):
+        TaskInstruction()(TensorDict(task_id=torch.tensor([1, 10]), batch_size=[2]))
 
 
 def test_partial_reset_of_a_batched_env_keeps_running():

@@ -22,6 +22,7 @@ Keys (shown for batch_size ``[]``; ``num_envs=N`` puts a leading ``[N]`` on all 
   (see :mod:`hvla.envs.health_transforms`) can change it mid-episode.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,6 +75,16 @@ class EnvBackend:
     def make_env(self, **env_kwargs: Any) -> "DegradedArmEnv":
         options = {"fast_render": True} if self.fast_render else {}
         return DegradedArmEnv(backend=self.name, **options, **env_kwargs)
+
+
+def instruction_entry(
+    texts: Sequence[str], batch_size: torch.Size, device: torch.device | str | None = None
+) -> NonTensorData | NonTensorStack:
+    """The ``"language_instruction"`` entry of a TensorDict of ``batch_size`` with one text per row:
+    one shared ``NonTensorData`` when every row has the same text (much cheaper for TorchRL to carry)."""
+    if len(set(texts)) == 1:
+        return NonTensorData(texts[0], batch_size=batch_size, device=device)
+    return NonTensorStack(*(NonTensorData(text, device=device) for text in texts))
 
 
 class DegradedArmEnv(EnvBase):
@@ -262,10 +273,7 @@ class DegradedArmEnv(EnvBase):
         health = torch.from_numpy(np.stack([sim.health for sim in self.sims]).astype(np.float32))
         episodes = torch.from_numpy(self._episodes.copy())
         # On the env's device, as the rest: a partial reset merges it with the previous step's value.
-        if len(set(self._instructions)) == 1:  # one shared value: much cheaper for TorchRL to carry
-            instruction = NonTensorData(self._instructions[0], batch_size=self.batch_size, device=self.device)
-        else:
-            instruction = NonTensorStack(*(NonTensorData(text, device=self.device) for text in self._instructions))
+        instruction = instruction_entry(self._instructions, self.batch_size, self.device)
         out = TensorDict(
             {
                 "observation": {

@@ -17,13 +17,13 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Unbounded
-from torchrl.envs import Compose, EnvBase, InitTracker, MultiAction, ParallelEnv, Transform, TransformedEnv
+from torchrl.envs import Compose, EnvBase, ExcludeTransform, InitTracker, MultiAction, ParallelEnv, Transform, TransformedEnv
 
 from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.health_transforms import HealthDistribution, HealthDraw, HealthSampler, RandomHealth
 from hvla.envs.sim import TARGET_BOWL
 from hvla.envs.tasks import NUM_TASKS, TRAIN_INIT_STATES, check_init_states
-from hvla.keys import CHUNK_SIZE
+from hvla.keys import CHUNK_SIZE, INSTRUCTION_KEY
 
 #: [.., 7]: target bowl xyz, plate xyz (world, metres), episode progress (elapsed / limit).
 PRIVILEGED_STATE_KEY = ("privileged", "state")
@@ -164,8 +164,11 @@ def make_residual_env(
     """A batched env (``num_envs`` arms in this process) stepping one action at a time, with random starts.
 
     Each row's cameras render at its episode's chunk starts (``render_every=chunk_size``), where
-    the frozen chunk policy looks; ``InitTracker`` marks the resets it re-plans at.
+    the frozen chunk policy looks; ``InitTracker`` marks the resets it re-plans at. The language
+    instruction is left out of the steps: TorchRL's work to carry one string per row through every
+    step outweighs the batched physics. The chunk policy reads it back from ``task_id`` where it
+    plans (:func:`hvla.modules.residual.residual_chunk_policy`).
     """
     env = DegradedArmEnv(num_envs=num_envs, image_size=image_size, max_episode_steps=max_episode_steps, render_every=chunk_size)
     starts = EpisodeStarts(RandomHealth(health, seed=[*seed, 0]), seed=[*seed, 1])
-    return TransformedEnv(env, Compose(starts, PrivilegedState(), InitTracker()))
+    return TransformedEnv(env, Compose(starts, PrivilegedState(), ExcludeTransform(INSTRUCTION_KEY), InitTracker()))

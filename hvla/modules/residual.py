@@ -19,6 +19,8 @@ the BC policy exactly until training moves it.
   the stored inputs) over ``RESIDUAL_SAMPLE_KEY``.
 - :class:`ResidualCritic`: V(proprioception, health, privileged state, task), an asymmetric critic (PPO).
 - :class:`ResidualQCritic` / :func:`make_residual_qvalue`: Q(the actor's inputs, privileged state, task, u), SAC's.
+- :func:`residual_chunk_policy`: the frozen policy as the residual env's chunk policy
+  (:class:`TaskInstruction` gives it the instruction that env leaves out).
 - :func:`make_residual_policy`: chunk policy -> residual -> executed ``"action"`` (sampling or
   deterministic), the collector's and the evaluation's per-step policy.
 - :func:`save_residual` / :func:`load_residual`: a residual directory (config JSON + safetensors).
@@ -26,11 +28,13 @@ the BC policy exactly until training moves it.
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
+from tensordict import TensorDictBase
 from tensordict.nn import (
     ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
@@ -41,10 +45,22 @@ from tensordict.nn import (
 from torch import nn
 from torchrl.modules import IndependentNormal, TanhNormal
 
+from hvla.envs.arm_env import instruction_entry
 from hvla.envs.refine import PRIVILEGED_STATE_DIM, PRIVILEGED_STATE_KEY
-from hvla.envs.tasks import NUM_TASKS
+from hvla.envs.tasks import NUM_TASKS, TASKS
 from hvla.health import NUM_JOINTS
-from hvla.keys import ACTION_DIM, ACTION_KEY, CHUNK_SIZE, HEALTH_KEY, JOINT_POS_KEY, JOINT_VEL_KEY, STATE_DIM, STATE_KEY
+from hvla.keys import (
+    ACTION_DIM,
+    ACTION_KEY,
+    CHUNK_SIZE,
+    HEALTH_KEY,
+    INSTRUCTION_KEY,
+    JOINT_POS_KEY,
+    JOINT_VEL_KEY,
+    STATE_DIM,
+    STATE_KEY,
+)
+from hvla.modules.chunking import ChunkedPolicy
 
 #: The frozen chunk policy's action for this step (env units) and its index within the chunk (int64).
 BASE_ACTION_KEY = ("residual", "base_action")
@@ -219,6 +235,30 @@ def make_residual_actor(actor: ResidualActor) -> ProbabilisticTensorDictSequenti
             **distribution,
         ),
     )
+
+
+class TaskInstruction(TensorDictModuleBase):
+    """Writes each row's language instruction, looked up from its ``task_id`` in ``instructions``
+    (default: our suite's), for a policy on an env that leaves the strings out of its steps."""
+
+    def __init__(self, instructions: Sequence[str] = tuple(task.instruction for task in TASKS)) -> None:
+        super().__init__()
+        self.instructions = tuple(instructions)
+        self.in_keys, self.out_keys = ["task_id"], [INSTRUCTION_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        task_ids = tensordict.get("task_id").reshape(-1).tolist()
+        unknown = sorted({task for task in task_ids if not 0 <= task < len(self.instructions)})
+        if unknown:
+            raise ValueError(f"task_id {unknown} has no instruction (tasks 0..{len(self.instructions) - 1})")
+        texts = [self.instructions[task] for task in task_ids]
+        return tensordict.set(INSTRUCTION_KEY, instruction_entry(texts, tensordict.batch_size, tensordict.device))
+
+
+def residual_chunk_policy(policy: TensorDictModuleBase) -> ChunkedPolicy:
+    """``policy`` planning chunks on the residual env (``hvla.envs.refine.make_residual_env``): it reads
+    the instruction from ``task_id`` where it plans, writes ``BASE_ACTION_KEY`` and ``CHUNK_STEP_KEY``."""
+    return ChunkedPolicy(TensorDictSequential(TaskInstruction(), policy), action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
 
 
 def make_residual_policy(chunk_policy: TensorDictModuleBase, actor: ResidualActor, explore: bool) -> TensorDictSequential:

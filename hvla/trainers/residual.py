@@ -47,10 +47,8 @@ from hvla.envs.health_transforms import HealthDistribution
 from hvla.envs.refine import make_residual_env
 from hvla.evaluation.plots import plot_learning_curve, plot_success_curve
 from hvla.health import NUM_JOINTS
-from hvla.modules import ChunkedPolicy, HealthConditionedVLA
+from hvla.modules import HealthConditionedVLA
 from hvla.modules.residual import (
-    BASE_ACTION_KEY,
-    CHUNK_STEP_KEY,
     CRITIC_INPUT_KEYS,
     RESIDUAL_LOG_PROB_KEY,
     RESIDUAL_SAMPLE_KEY,
@@ -60,6 +58,7 @@ from hvla.modules.residual import (
     ResidualSpec,
     make_residual_actor,
     make_residual_policy,
+    residual_chunk_policy,
     save_residual,
 )
 from hvla.objectives.ppo import add_potential_shaping
@@ -366,7 +365,7 @@ def make_residual_collector(
     ``collector_workers > 1`` its multi-process (or Ray) collector, one batched env per worker, whose
     batches stack the workers' ``[num_envs, steps]`` ones (time stays last, as GAE reads it);
     ``update_policy_weights_()`` sends the residual's new weights to the workers."""
-    chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
+    chunk_policy = residual_chunk_policy(policy)
     acting = make_residual_policy(chunk_policy, actor, explore=True)
     frames = config.num_envs * config.steps_per_env
     if config.collector_workers == 1:

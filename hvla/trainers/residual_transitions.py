@@ -31,7 +31,14 @@ from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.refine import PRIVILEGED_STATE_KEY
 from hvla.keys import ACTION_KEY, HEALTH_KEY, JOINT_POS_KEY, JOINT_VEL_KEY, STATE_KEY
 from hvla.modules import ChunkedPolicy, HealthConditionedVLA
-from hvla.modules.residual import BASE_ACTION_KEY, CHUNK_STEP_KEY, RESIDUAL_SAMPLE_KEY, ApplyResidual, ResidualSpec
+from hvla.modules.residual import (
+    BASE_ACTION_KEY,
+    CHUNK_STEP_KEY,
+    RESIDUAL_SAMPLE_KEY,
+    ApplyResidual,
+    ResidualSpec,
+    residual_chunk_policy,
+)
 from hvla.objectives.ppo import add_potential_shaping
 from hvla.trainers.residual import ResidualConfig
 
@@ -119,7 +126,7 @@ def record_prior_transitions(
     """At least ``transitions`` expert transitions on ``config``'s training env, and their
     episodes' count and success rate (the episodes that ended while recording)."""
     env = config.make_env(policy, PRIOR_SEED_STREAM)
-    chunk_policy = ChunkedPolicy(policy, action_key=BASE_ACTION_KEY, step_key=CHUNK_STEP_KEY)
+    chunk_policy = residual_chunk_policy(policy)
     driver = ExpertResidualPolicy(chunk_policy, env.base_env, config.spec, expert)
     frames = config.num_envs * config.steps_per_env
     collector = Collector(env, driver, frames_per_batch=frames, total_frames=-1)
