@@ -37,6 +37,7 @@ FLAG_MATRIX = [
     (BCFinetuneConfig, ["--data.healthy_per_task", "11"], "--data.healthy_per_task"),
     (BCFinetuneConfig, ["--data.episodes_per_cell", "31"], "--data.episodes_per_cell"),
     (BCFinetuneConfig, ["--train.steps", "0"], "--train.steps"),
+    (BCFinetuneConfig, ["--train.ema_decay", "1"], "--train.ema_decay must lie in \\(0, 1\\)"),
     (BCFinetuneConfig, ["--dagger.expert_share", "1.5"], "--dagger.expert_share"),
     (BCFinetuneConfig, ["--dagger.rounds", "0", "--dagger.policy_first", "true"], "--dagger.policy_first"),
     (BCFinetuneConfig, ["--data.policy_first", "true", "--data.execution_noise", "0.3"], "--data.execution_noise"),

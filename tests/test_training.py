@@ -33,6 +33,7 @@ from hvla.modules import (
 )
 from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
 from hvla.trainers import TRAINER_STATE, StepBatchSampler, TrainConfig, train
+from hvla.trainers.averaging import ParameterEMA
 from hvla.trainers.checkpointing import CHECKSUMS
 
 IMAGE = 32
@@ -183,16 +184,60 @@ def test_a_residual_from_a_base_starts_as_the_base_and_trains_alone(dataset_root
     assert changed and all(".health_residual." in k for k in changed), sorted(changed)
 
 
-def test_a_killed_run_resumes_to_the_same_result(dataset_root, tmp_path):
+@pytest.mark.parametrize("ema_decay", [None, 0.9])
+def test_a_killed_run_resumes_to_the_same_result(dataset_root, tmp_path, ema_decay):
     dataset = open_training_dataset(dataset_root)
-    train(_base(dataset_root), dataset, TrainConfig(steps=10, **CONFIG), tmp_path / "straight")
+    settings = {**CONFIG, "ema_decay": ema_decay}
+    train(_base(dataset_root), dataset, TrainConfig(steps=10, **settings), tmp_path / "straight")
     # "Kill" after step 8: keep only its checkpoint, as a crash before step 9 would.
-    train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path / "killed")
+    train(_base(dataset_root), dataset, TrainConfig(steps=8, **settings), tmp_path / "killed")
     shutil.rmtree(tmp_path / "killed" / "model")
-    train(_base(dataset_root, seed=123), dataset, TrainConfig(steps=10, **CONFIG), tmp_path / "killed")
+    train(_base(dataset_root, seed=123), dataset, TrainConfig(steps=10, **settings), tmp_path / "killed")
     straight, resumed = _weights(tmp_path / "straight" / "model"), _weights(tmp_path / "killed" / "model")
     for name, value in straight.items():
         torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=name)
+
+
+def test_an_ema_run_trains_as_a_plain_one_and_saves_the_average_of_its_trained_weights(dataset_root, tmp_path):
+    dataset = open_training_dataset(dataset_root)
+    start = _base(dataset_root).state_dict()
+    plain = _weights(train(_base(dataset_root), dataset, TrainConfig(steps=8, **CONFIG), tmp_path / "plain").model_dir)
+    averaged_run = train(_base(dataset_root), dataset, TrainConfig(steps=8, ema_decay=0.9, **CONFIG), tmp_path / "ema")
+    averaged = _weights(averaged_run.model_dir)
+    # The optimiser's weights (what the checkpoint resumes from) are the plain run's; the saved model is the average.
+    last_checkpoint = tmp_path / "ema" / "checkpoints" / "step-0000008"
+    for name, value in _weights(last_checkpoint).items():
+        torch.testing.assert_close(value, plain[name], rtol=0, atol=0, msg=name)
+    moved = [name for name, value in plain.items() if not torch.equal(value, start[name])]
+    assert moved
+    for name in moved:
+        assert not torch.equal(averaged[name], plain[name]), name
+        assert not torch.equal(averaged[name], start[name]), name
+    for name in set(plain) - set(moved):
+        assert torch.equal(averaged[name], plain[name]), name
+
+
+def test_parameter_ema_follows_its_warmed_up_decay():
+    weight = torch.nn.Parameter(torch.zeros(2))
+    ema = ParameterEMA([("weight", weight)], decay=0.5)
+    expected = torch.zeros(2)
+    for value in (1.0, 2.0, 3.0, 4.0):
+        rate = min(0.5, (1 + ema.updates) / (10 + ema.updates))
+        with torch.no_grad():
+            weight.fill_(value)
+        ema.update()
+        expected = rate * expected + (1 - rate) * value
+        torch.testing.assert_close(ema.average["weight"], expected)
+    with ema.swapped_in():
+        torch.testing.assert_close(weight.detach(), expected)
+    assert torch.equal(weight.detach(), torch.full((2,), 4.0))
+    restored = ParameterEMA([("weight", weight)], decay=0.5)
+    restored.load_state_dict(ema.state_dict())
+    assert restored.updates == 4 and torch.equal(restored.average["weight"], ema.average["weight"])
+    with pytest.raises(ValueError, match="other parameters"):
+        ParameterEMA([("bias", weight)], decay=0.5).load_state_dict(ema.state_dict())
+    with pytest.raises(ValueError, match="decay"):
+        ParameterEMA([("weight", weight)], decay=1.0)
 
 
 def test_resume_with_other_settings_is_refused(dataset_root, tmp_path):

@@ -1,7 +1,8 @@
 """The behaviour-cloning trainer shared by ``recipes/pretrain.py`` and ``recipes/bc_finetune.py``.
 
 Deterministic and resumable: batch ``k`` is a pure function of (seed, k), and a checkpoint holds
-the weights, the optimiser and scheduler state, the RNG state and the loss history, so a killed
+the weights, the optimiser and scheduler state, the RNG state, the loss history and, with
+``ema_decay``, the weights' moving average (:mod:`hvla.trainers.averaging`), so a killed
 run resumed from its last checkpoint ends where an uninterrupted one would. Checkpoints are
 published atomically by ``hvla.trainers.checkpointing``.
 
@@ -10,10 +11,11 @@ batch, DDP averages the gradients, and the weights end as one process's would wi
 ``batch_size``; rank 0 alone logs and writes checkpoints and the final model.
 
 Layout of ``output_dir``: ``checkpoints/step-XXXXXXX/`` (model + ``trainer_state.pt``),
-``latest`` (name of the newest checkpoint), ``model/`` (the final model), ``logs/`` (TorchRL
+``latest`` (name of the newest checkpoint), ``model/`` (the final model: the average with ``ema_decay``), ``logs/`` (TorchRL
 logger, CSV by default), ``loss_curve.png``.
 """
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -45,6 +47,7 @@ from hvla.evaluation.plots import plot_loss_curve
 from hvla.keys import ACTION_IS_PAD_KEY
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives import add_bc_targets, chunk_bc_loss
+from hvla.trainers.averaging import ParameterEMA
 from hvla.trainers.checkpointing import check_same_settings, load_checkpoint, save_checkpoint
 
 
@@ -71,6 +74,9 @@ class TrainConfig:
     decay_step: int | None = None
     # Learning-rate factor from decay_step on, in (0, 1].
     decay_factor: float = 0.1
+    # Save (and validate) an exponential moving average of the trained weights with this decay, warmed up as
+    # (1 + n) / (10 + n) over the first updates (null: the last weights). Checkpoints keep both.
+    ema_decay: float | None = None
     # Gradient-norm clip (null: none).
     grad_clip: float | None = 1.0
     # Clip normalised action targets to [-1, 1] (BOUNDS_Q99). Off for fine-tuning a frozen head's
@@ -114,6 +120,9 @@ class TrainConfig:
             self.decay_step is None or self.decay_step >= 0, f"--train.decay_step must be >= 0 or null, got {self.decay_step}"
         )
         _require(0 < self.decay_factor <= 1, f"--train.decay_factor must lie in (0, 1], got {self.decay_factor}")
+        _require(
+            self.ema_decay is None or 0 < self.ema_decay < 1, f"--train.ema_decay must lie in (0, 1) or be null, got {self.ema_decay}"
+        )
         _require(self.validation_episodes >= 0, f"--train.validation_episodes must be >= 0, got {self.validation_episodes}")
         _require(self.num_workers >= 0, f"--train.num_workers must be >= 0, got {self.num_workers}")
         _require(self.grad_clip is None or self.grad_clip > 0, f"--train.grad_clip must be > 0 or null, got {self.grad_clip}")
@@ -223,11 +232,13 @@ def train(
     loss_module = chunk_bc_loss(policy)
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, config.learning_rate_factor)
+    trained = [(name, p) for name, p in policy.named_parameters() if p.requires_grad]
+    ema = ParameterEMA(trained, config.ema_decay) if config.ema_decay is not None else None
     history: list[tuple[int, float]] = []
     validation_history: list[tuple[int, float]] = []
-    step, rng_state = _resume(output_dir, policy, optimizer, scheduler, config, history, validation_history)
+    step, rng_state = _resume(output_dir, policy, optimizer, scheduler, ema, config, history, validation_history)
     validate = (
-        _validation_loss_fn(policy, loss_module, validation, config, device) if validation is not None and world.is_main else None
+        _validation_loss_fn(policy, loss_module, validation, config, device, ema) if validation is not None and world.is_main else None
     )
     model = data_parallel(loss_module)  # after the resume, which loads weights in place
 
@@ -273,6 +284,8 @@ def train(
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad(set_to_none=True)
+        if ema is not None:
+            ema.update()
         step += 1
         history.append((step, running))
         if logger is not None and (step % config.log_every == 0 or step == config.steps):
@@ -297,11 +310,15 @@ def train(
                     "history": history,
                     "validation_history": validation_history,
                 }
+                if ema is not None:
+                    state["ema"] = ema.state_dict()
                 if world.size > 1:
                     state["rng_by_rank"] = rng_by_rank
                 save_checkpoint(output_dir, f"step-{step:07d}", policy, state)
     progress.close()
     policy.eval()
+    if ema is not None:
+        ema.copy_to_parameters()
     model_dir = output_dir / "model"
     if world.is_main:
         policy.save_pretrained(model_dir)
@@ -312,10 +329,16 @@ def train(
 
 
 def _validation_loss_fn(
-    policy: HealthConditionedVLA, loss_module, validation: Subset, config: TrainConfig, device: torch.device
+    policy: HealthConditionedVLA,
+    loss_module,
+    validation: Subset,
+    config: TrainConfig,
+    device: torch.device,
+    ema: ParameterEMA | None = None,
 ) -> Callable[[], float]:
     """A function returning the eval-mode BC loss over a fixed draw of ``validation``'s frames,
-    weighted by each batch's unpadded chunk steps, leaving the policy's mode and torch's RNG as they were."""
+    weighted by each batch's unpadded chunk steps, leaving the policy's mode and torch's RNG as they were;
+    with ``ema``, the loss of the averaged weights (the ones the run saves)."""
     draw = torch.randperm(len(validation), generator=torch.Generator().manual_seed(config.seed))[: config.validation_frames]
     frames = Subset(validation, sorted(draw.tolist()))
 
@@ -323,7 +346,8 @@ def _validation_loss_fn(
         was_training = policy.training
         policy.eval()
         total, weight = 0.0, 0
-        with torch.random.fork_rng(devices=[]), torch.no_grad():
+        averaged = ema.swapped_in() if ema is not None else contextlib.nullcontext()
+        with torch.random.fork_rng(devices=[]), torch.no_grad(), averaged:
             for batch in make_dataloader(frames, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers):
                 batch = add_bc_targets(batch_to_tensordict(batch).to(device), policy, config.clip_action_targets)
                 with autocast(device, config.precision):
@@ -374,7 +398,7 @@ def warn_without_successes(dataset: Dataset) -> None:
 
 
 def _resume(
-    output_dir, policy, optimizer, scheduler, config: TrainConfig, history, validation_history
+    output_dir, policy, optimizer, scheduler, ema: ParameterEMA | None, config: TrainConfig, history, validation_history
 ) -> tuple[int, torch.Tensor | None]:
     """Load the latest checkpoint into the given objects; returns its step and this process's RNG state.
 
@@ -396,6 +420,8 @@ def _resume(
         return 0, None
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
+    if ema is not None:
+        ema.load_state_dict(state["ema"])
     for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
         group["lr"] = base_lr * config.learning_rate_factor(scheduler.last_epoch)  # the next step's, under this schedule
     history.extend(state["history"])
