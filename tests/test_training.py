@@ -32,7 +32,7 @@ from hvla.modules import (
     HealthVLAConfig,
 )
 from hvla.objectives import add_bc_targets, chunk_bc_loss, chunk_l1_by_condition, out_of_range_targets
-from hvla.trainers import TRAINER_STATE, StepBatchSampler, TrainConfig, train
+from hvla.trainers import TRAINER_STATE, MethodConfig, StepBatchSampler, TrainConfig, fine_tune, train
 from hvla.trainers.averaging import ParameterEMA
 from hvla.trainers.checkpointing import CHECKSUMS
 
@@ -238,6 +238,18 @@ def test_parameter_ema_follows_its_warmed_up_decay():
         ParameterEMA([("bias", weight)], decay=0.5).load_state_dict(ema.state_dict())
     with pytest.raises(ValueError, match="decay"):
         ParameterEMA([("weight", weight)], decay=1.0)
+
+
+def test_fine_tuning_initialises_its_new_modules_from_the_training_seed(dataset_root, tmp_path):
+    _base(dataset_root).save_pretrained(tmp_path / "base")
+    dataset = open_training_dataset(dataset_root)
+    models = []
+    for run, leftover_seed in (("first", 1), ("second", 2)):
+        torch.manual_seed(leftover_seed)  # whatever state the caller's RNG is in
+        result = fine_tune(tmp_path / "base", [dataset], MethodConfig(), TrainConfig(steps=2, **CONFIG), tmp_path / run)
+        models.append(_weights(result.model_dir))
+    for name, value in models[0].items():
+        torch.testing.assert_close(models[1][name], value, rtol=0, atol=0, msg=name)
 
 
 def test_resume_with_other_settings_is_refused(dataset_root, tmp_path):

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from torch.utils.data import ConcatDataset
 
 from hvla.agents.episodes import ExpertLabelledEpisodes, PolicyFirstEpisodes
@@ -77,8 +78,10 @@ def fine_tune(
 ) -> TrainResult:
     """A fresh health-conditioned copy of ``base`` trained on ``datasets`` (resumes in ``output``).
 
-    The frozen head keeps the normalisation statistics the base was trained with.
+    The frozen head keeps the normalisation statistics the base was trained with; the new modules'
+    initial weights follow ``train_config.seed``, whatever state torch's RNG was left in.
     """
+    torch.manual_seed(train_config.seed)
     policy = HealthConditionedVLA.from_base(
         base, healthy_anchored=method.healthy_anchored, health_residual=method.health_residual
     )
