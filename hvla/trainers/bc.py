@@ -223,16 +223,14 @@ def train(
     torch.manual_seed(config.seed + world.rank)
     policy.to(device)
     if trainable is None:
-        parameters = list(policy.parameters())
-        for parameter in parameters:
-            parameter.requires_grad_(True)
+        policy.requires_grad_(True)
     else:
         policy.set_trainable(trainable)
-        parameters = [p for p in policy.parameters() if p.requires_grad]
+    trained = [(name, p) for name, p in policy.named_parameters() if p.requires_grad]
+    parameters = [p for _, p in trained]
     loss_module = chunk_bc_loss(policy)
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, config.learning_rate_factor)
-    trained = [(name, p) for name, p in policy.named_parameters() if p.requires_grad]
     ema = ParameterEMA(trained, config.ema_decay) if config.ema_decay is not None else None
     history: list[tuple[int, float]] = []
     validation_history: list[tuple[int, float]] = []
