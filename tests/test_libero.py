@@ -110,3 +110,19 @@ def test_an_onset_shrinks_the_range_around_the_angle_the_joint_has(env):
     angle = env.sim.data.qpos[1]
     env.sim.set_health(health_from_weakness(1, 1.0))
     np.testing.assert_allclose(env.sim.model.jnt_range[1], [angle, angle])
+
+
+def test_an_init_state_is_one_scene_in_every_episode(env):
+    """LIBERO's reset moves the fixtures (cabinet, stove) by centimetres; the backend puts them back, leaving numpy's RNG alone."""
+
+    def scene() -> tuple[np.ndarray, np.ndarray]:
+        _reset(env, np.ones(7), init_state_id=1)
+        return env.sim.model.body_pos.copy(), env.sim.data.qpos.copy()
+
+    rng = np.random.get_state()[1].copy()
+    first = scene()
+    _reset(env, np.ones(7), init_state_id=2)
+    again = scene()
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])
+    np.testing.assert_array_equal(np.random.get_state()[1], rng)
