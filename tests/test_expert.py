@@ -1,6 +1,7 @@
 """The scripted expert: solves the healthy tasks, and its health-aware plan beats the blind one."""
 
 import dataclasses
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -121,6 +122,17 @@ def test_rehearsal_keeps_the_preferred_grasp_and_leaves_the_simulation_as_it_was
     assert checks_only.plan.rim_angle != expert.plan.rim_angle and checks_only.plan.tilt == pytest.approx(np.deg2rad(45))
     # The episode replays its rehearsal: the same physics from the same state.
     assert run_episode(3, 30, health)
+
+
+def test_expert_version_names_the_code(tmp_path, monkeypatch):
+    """A rule changed in the planner's code, not in ``ExpertConfig``, is a new expert too: its caches are not reused."""
+    import hvla.agents.planner as planner
+
+    before = expert_version()
+    edited = tmp_path / "planner.py"
+    edited.write_text(Path(planner.__file__).read_text().replace("COLLISION_DEPTH = 0.003", "COLLISION_DEPTH = 0.004"))
+    monkeypatch.setattr(planner, "__file__", str(edited))
+    assert expert_version() != before
 
 
 def test_expert_version_names_the_configuration():

@@ -8,8 +8,10 @@ health-aware expert plans with the degraded arm; the health-blind one runs the n
 
 import dataclasses
 import json
+import sys
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -17,6 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
+from hvla.agents import planner
 from hvla.agents.planner import GRIPPER_CLOSE, GraspCandidate, Plan, Waypoint, WaypointPlanner, rotation_error
 from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.sim import POSITION_SCALE, ROTATION_SCALE, Simulation
@@ -77,11 +80,19 @@ class ExpertConfig:
     bowl_rest_speed: float = 0.02
 
 
+def _code_digest() -> str:
+    """Eight hex digits naming the expert's code: this module and its planner's, as the files are now."""
+    source = b"".join(Path(module.__file__).read_bytes() for module in (sys.modules[__name__], planner))
+    return f"{zlib.crc32(source):08x}"
+
+
 def expert_version(config: ExpertConfig | None = None) -> str:
-    """Eight hex digits naming an expert configuration: caches of recorded episodes are keyed by it,
-    so changing a rule of the expert (a field of ``ExpertConfig``) records afresh."""
+    """Eight hex digits naming the expert, its configuration and its code: caches of recorded and
+    evaluated episodes are keyed by it, so changing a rule of the expert (a field of ``ExpertConfig``
+    or a line of the expert's or the planner's module) records and plays afresh."""
     fields = dataclasses.asdict(config or ExpertConfig())
-    return f"{zlib.crc32(json.dumps(fields, sort_keys=True, default=float).encode()):08x}"
+    identity = {"config": fields, "code": _code_digest()}
+    return f"{zlib.crc32(json.dumps(identity, sort_keys=True, default=float).encode()):08x}"
 
 
 class ScriptedExpert:

@@ -19,7 +19,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import EnvBase, Transform
 
-from hvla.agents.expert import ExpertConfig, ExpertPolicy
+from hvla.agents.expert import ExpertConfig, ExpertPolicy, expert_version
 from hvla.devices import OnDevice, check_precision, resolve_device
 from hvla.io import file_digest
 from hvla.keys import CAMERAS, HEALTH_ESTIMATE_KEY
@@ -77,7 +77,8 @@ class ExpertAgent:
         return f"scripted expert (health_aware={self.health_aware})"
 
     def identity(self) -> dict[str, Any]:
-        return {"agent": "expert", "config": asdict(ExpertConfig(health_aware=self.health_aware))}
+        config = ExpertConfig(health_aware=self.health_aware)
+        return {"agent": "expert", "config": asdict(config), "version": expert_version(config)}
 
     def env_transforms(self) -> list[Transform]:
         return []
