@@ -203,8 +203,8 @@ def solves_with_the_bowl_moved(shift: np.ndarray, config: ExpertConfig) -> bool:
 
 
 def test_the_expert_plans_again_for_a_bowl_that_moved_on_its_own():
-    """3 cm away from the side the fingers come from: the first plan misses the rim, the second one grasps it."""
-    away = np.array([0.0, 0.03, 0.0])
+    """4 cm away from the side the fingers come from: the first plan misses the rim, the second one grasps it."""
+    away = np.array([0.0, 0.04, 0.0])
     assert solves_with_the_bowl_moved(away, ExpertConfig())
     assert not solves_with_the_bowl_moved(away, ExpertConfig(replan_after_bowl_moves=None))
 

@@ -102,6 +102,7 @@ class WaypointPlanner:
         self.config = config
         self._scratch: mujoco.MjData | None = None
         self._arm_bodies: np.ndarray | None = None
+        self._finger_bodies: np.ndarray | None = None
 
     def plan(self, rehearsal: Follower | None = None) -> Plan:
         """Plan from the current (just reset) simulation state; ``rehearsal`` plays a rejected nominal plan."""
@@ -111,6 +112,7 @@ class WaypointPlanner:
         if self._scratch is None or self._scratch.model is not sim.model:  # LIBERO's hard reset rebuilds the model
             self._scratch = mujoco.MjData(sim.model)
             self._arm_bodies = _subtree(sim.model, sim.model.jnt_bodyid[list(sim.model.jnt_qposadr).index(0)])
+            self._finger_bodies = _finger_bodies(sim.model, self._arm_bodies)
         self._scratch.mocap_pos[:], self._scratch.mocap_quat[:] = sim.data.mocap_pos, sim.data.mocap_quat
         health = sim.health if self.config.health_aware else np.ones(NUM_JOINTS)
         ranges = sim.joint_ranges(health)
@@ -284,12 +286,14 @@ class WaypointPlanner:
 
     def _joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[tuple[Waypoint, np.ndarray]]:
         """Each waypoint with its posture, after the Cartesian poses (and postures) of joint-space
-        interpolation from the previous one."""
+        interpolation from the previous one (the first from where the arm starts, so the move into
+        the plan is checked and followed like every other)."""
         model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
         path: list[tuple[Waypoint, np.ndarray]] = []
         previous = self.sim.data.qpos[:NUM_JOINTS].copy()
+        previous_position = self.sim.data.site_xpos[site].copy()
         for waypoint, q in zip(waypoints, postures, strict=True):
-            if np.linalg.norm(waypoint.position - (path[-1][0].position if path else waypoint.position)) > 0.05:
+            if np.linalg.norm(waypoint.position - previous_position) > 0.05:
                 for fraction in np.linspace(0, 1, self.config.joint_path_points + 2)[1:-1]:
                     between = previous + fraction * (q - previous)
                     data.qpos[:NUM_JOINTS] = between
@@ -297,17 +301,18 @@ class WaypointPlanner:
                     pose = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
                     path.append((Waypoint(*pose, waypoint.gripper, 0.03, 15, carrying=waypoint.carrying), between))
             path.append((waypoint, q))
-            previous = q
+            previous, previous_position = q, waypoint.position
         return path
 
     def _collides(self, path: list[tuple[Waypoint, np.ndarray]], grasp_rotation: np.ndarray, bowl_offset: np.ndarray) -> bool:
         """Whether the arm, or the bowl while it is carried (held as grasped), runs into the scene at a posture of ``path``.
 
         Contacts of the fingers with the target bowl, and of the carried bowl with the arm and the
-        plate, are the task's own.
+        plate, are the task's own; the rest of the hand meeting the bowl before it is carried (a
+        tilted palm landing on the rim, which holds the fingers above the wall) is not.
         """
         sim, model, data = self.sim, self.sim.model, self._scratch
-        target, plate, arm = sim.target_body, sim.plate_body, self._arm_bodies
+        target, plate, arm, fingers = sim.target_body, sim.plate_body, self._arm_bodies, self._finger_bodies
         bowl_qpos = model.jnt_qposadr[model.body_jntadr[target]]
         bowl_pose = sim.data.qpos[bowl_qpos : bowl_qpos + 7].copy()
         # The bowl's pose in the hand's frame, constant while carried.
@@ -330,9 +335,21 @@ class WaypointPlanner:
             blocked = on_arm.any(axis=1) & ~on_arm.all(axis=1) & ~on_bowl.any(axis=1)
             if waypoint.carrying:
                 blocked |= on_bowl.any(axis=1) & ~on_arm.any(axis=1) & ~(bodies == plate).any(axis=1)
+            else:
+                blocked |= on_bowl.any(axis=1) & (on_arm & ~fingers[bodies]).any(axis=1)
             if np.any(deep & blocked):
                 return True
         return False
+
+
+def _finger_bodies(model: mujoco.MjModel, arm: np.ndarray) -> np.ndarray:
+    """A mask over bodies: the gripper's fingers, the arm's bodies moved by a joint that is not one of the arm's seven."""
+    fingers = np.zeros(model.nbody, dtype=bool)
+    for joint in range(model.njnt):
+        body = model.jnt_bodyid[joint]
+        if arm[body] and model.jnt_qposadr[joint] >= NUM_JOINTS:
+            fingers |= _subtree(model, body)
+    return fingers
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
