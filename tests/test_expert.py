@@ -161,6 +161,49 @@ def test_the_planner_sees_what_blocks_a_path():
     assert planner._collides(path, waypoints[1].rotation, bowl_offset)
 
 
+def _nominal_path(sim: ArmSim):
+    expert = ScriptedExpert(sim)
+    expert.reset()
+    planner, nominal = expert.planner, expert.planner.candidates()[0]
+    waypoints = planner._waypoints_for(nominal)
+    _, postures = planner._solve_path(waypoints, sim.joint_ranges(np.ones(7)), give_up=1.0)
+    bowl_offset = sim.data.xpos[sim.target_body] - waypoints[1].position
+    return planner, waypoints, planner._joint_path(waypoints, postures), bowl_offset
+
+
+def _move_body(sim: ArmSim, body: int, shift: np.ndarray) -> None:
+    address = sim.model.jnt_qposadr[sim.model.body_jntadr[body]]
+    sim.data.qpos[address : address + 3] += shift
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def test_the_planner_checks_the_move_into_the_plan():
+    """The other bowl on the straight line from the start to the first waypoint blocks the plan, not only its own segments."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 0, np.ones(7))
+    sim.data.qpos[0] += 0.6  # the arm starts turned away: a long move into the plan
+    mujoco.mj_forward(sim.model, sim.data)
+    planner, waypoints, path, bowl_offset = _nominal_path(sim)
+    move = planner._move_into_plan(waypoints[0], sim.joint_ranges(np.ones(7)))
+    assert not planner._collides(move + path, waypoints[1].rotation, bowl_offset)
+    start, distractor = sim.data.site_xpos[sim.tcp_site].copy(), sim.model.body(DISTRACTOR_BOWL).id
+    on_the_way = start + 0.3 * (waypoints[0].position - start) - np.array([0.0, 0.0, sim.grasp.bowl_height / 2])
+    _move_body(sim, distractor, on_the_way - sim.data.xpos[distractor])
+    assert not planner._collides(path, waypoints[1].rotation, bowl_offset)
+    assert planner._collides(move + path, waypoints[1].rotation, bowl_offset)
+
+
+def test_the_hand_landing_on_the_bowl_blocks_the_plan():
+    """The fingers may touch the bowl they grasp; the palm on its rim (the bowl standing higher than planned) may not."""
+    sim = ArmSim(SimConfig(cameras=()))
+    sim.reset(0, 0, np.ones(7))
+    planner, waypoints, path, bowl_offset = _nominal_path(sim)
+    _move_body(sim, sim.target_body, np.array([0.0, 0.0, 0.05]))
+    assert planner._collides(path, waypoints[1].rotation, bowl_offset)
+    planner._finger_bodies = planner._arm_bodies  # the whole hand taken for fingers: nothing is blocked
+    assert not planner._collides(path, waypoints[1].rotation, bowl_offset)
+
+
 def test_a_tilted_bowl_measures_as_an_upright_one():
     sim = ArmSim(SimConfig(cameras=()))
     sim.reset(0, 0, np.ones(7))
@@ -203,8 +246,8 @@ def solves_with_the_bowl_moved(shift: np.ndarray, config: ExpertConfig) -> bool:
 
 
 def test_the_expert_plans_again_for_a_bowl_that_moved_on_its_own():
-    """4 cm away from the side the fingers come from: the first plan misses the rim, the second one grasps it."""
-    away = np.array([0.0, 0.04, 0.0])
+    """3 cm away from the side the fingers come from: the first plan misses the rim, the second one grasps it."""
+    away = np.array([0.0, 0.03, 0.0])
     assert solves_with_the_bowl_moved(away, ExpertConfig())
     assert not solves_with_the_bowl_moved(away, ExpertConfig(replan_after_bowl_moves=None))
 

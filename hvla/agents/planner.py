@@ -125,7 +125,8 @@ class WaypointPlanner:
             residual, postures = self._solve_path(waypoints, ranges, give_up=self.config.ik_tolerance)
             if residual < self.config.ik_tolerance and self._holds_against_gravity(postures, health):
                 path = self._joint_path(waypoints, postures)
-                if not self._collides(path, waypoints[self._GRASP].rotation, bowl_offset):
+                checked = self._move_into_plan(waypoints[0], ranges) + path
+                if not self._collides(checked, waypoints[self._GRASP].rotation, bowl_offset):
                     return Plan([waypoint for waypoint, _ in path], candidate, True, bowl_offset)
             if index == 0 and rehearse and self._rehearsal_succeeds(waypoints, bowl_offset, rehearsal):
                 return Plan(waypoints, candidate, True, bowl_offset)
@@ -286,14 +287,12 @@ class WaypointPlanner:
 
     def _joint_path(self, waypoints: list[Waypoint], postures: list[np.ndarray]) -> list[tuple[Waypoint, np.ndarray]]:
         """Each waypoint with its posture, after the Cartesian poses (and postures) of joint-space
-        interpolation from the previous one (the first from where the arm starts, so the move into
-        the plan is checked and followed like every other)."""
+        interpolation from the previous one."""
         model, data, site = self.sim.model, self._scratch, self.sim.tcp_site
         path: list[tuple[Waypoint, np.ndarray]] = []
         previous = self.sim.data.qpos[:NUM_JOINTS].copy()
-        previous_position = self.sim.data.site_xpos[site].copy()
         for waypoint, q in zip(waypoints, postures, strict=True):
-            if np.linalg.norm(waypoint.position - previous_position) > 0.05:
+            if np.linalg.norm(waypoint.position - (path[-1][0].position if path else waypoint.position)) > 0.05:
                 for fraction in np.linspace(0, 1, self.config.joint_path_points + 2)[1:-1]:
                     between = previous + fraction * (q - previous)
                     data.qpos[:NUM_JOINTS] = between
@@ -301,8 +300,27 @@ class WaypointPlanner:
                     pose = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
                     path.append((Waypoint(*pose, waypoint.gripper, 0.03, 15, carrying=waypoint.carrying), between))
             path.append((waypoint, q))
-            previous, previous_position = q, waypoint.position
+            previous = q
         return path
+
+    def _move_into_plan(self, first: Waypoint, ranges: np.ndarray) -> list[tuple[Waypoint, np.ndarray]]:
+        """Postures along the move from where the arm starts to the plan's first waypoint, for the collision check.
+
+        The controller takes that move as a straight line (position and rotation), so the postures
+        are the IK solutions of poses on it, each seeded with the last.
+        """
+        start = self.sim.data.site_xpos[self.sim.tcp_site].copy()
+        start_rotation = self.sim.data.site_xmat[self.sim.tcp_site].reshape(3, 3).copy()
+        turn = rotation_error(first.rotation, start_rotation)
+        angle = float(np.linalg.norm(turn))
+        q = self.sim.data.qpos[:NUM_JOINTS].copy()
+        moves = []
+        for fraction in np.linspace(0, 1, self.config.joint_path_points + 2)[1:-1]:
+            rotation = _rotation_about(turn, fraction * angle) @ start_rotation if angle > 1e-9 else start_rotation
+            pose = start + fraction * (first.position - start), rotation
+            q, _ = self._inverse_kinematics(*pose, q, ranges)
+            moves.append((Waypoint(*pose, first.gripper, first.tolerance, first.max_steps), q))
+        return moves
 
     def _collides(self, path: list[tuple[Waypoint, np.ndarray]], grasp_rotation: np.ndarray, bowl_offset: np.ndarray) -> bool:
         """Whether the arm, or the bowl while it is carried (held as grasped), runs into the scene at a posture of ``path``.
