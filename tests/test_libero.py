@@ -17,6 +17,7 @@ from hvla.agents.episodes import play  # noqa: E402
 from hvla.agents.expert import ExpertPolicy  # noqa: E402
 from hvla.data.collection import EpisodeSpec  # noqa: E402
 from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset  # noqa: E402
+from hvla.envs.libero import LiberoConfig, LiberoSim  # noqa: E402
 from hvla.health import health_from_weakness  # noqa: E402
 from hvla.keys import CAMERAS, image_key  # noqa: E402
 
@@ -126,3 +127,16 @@ def test_an_init_state_is_one_scene_in_every_episode(env):
     np.testing.assert_array_equal(first[0], again[0])
     np.testing.assert_array_equal(first[1], again[1])
     np.testing.assert_array_equal(np.random.get_state()[1], rng)
+
+
+def test_the_objects_are_measured_alike_whichever_init_state_comes_first():
+    """The expert's grasp geometry (its plans depend on it to the last bit) does not depend on the process's history:
+    next to the cookie box (task 6) it differed between a first episode at init state 0 and one at 10."""
+    first, other = LiberoSim(LiberoConfig(cameras=())), LiberoSim(LiberoConfig(cameras=()))
+    try:
+        first.reset(6, 0, np.ones(7))
+        other.reset(6, 10, np.ones(7))
+        assert other.grasp == first.grasp
+    finally:
+        first.close()
+        other.close()

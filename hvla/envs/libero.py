@@ -157,8 +157,8 @@ class LiberoSim:
         target, support = on_goals[0] if len(on_goals) == 1 else (None, None)
         self.target_body = None if target is None else robosuite_env.obj_body_id[target]
         self.plate_body = None if support is None else robosuite_env.obj_body_id[support]
-        self.grasp: GraspGeometry | None = None  # measured on the first init state
         self._fixture_poses = self._seeded_fixture_poses()
+        self.grasp = self._measured_grasp()
 
     # -- health -----------------------------------------------------------------------------
     def joint_ranges(self, health: np.ndarray) -> np.ndarray:
@@ -191,8 +191,6 @@ class LiberoSim:
         _keeping_numpy_rng(self._env.reset)  # a hard reset rebuilds the model: everything below is re-applied
         self._place_fixtures()
         self._env.set_init_state(self._init_states[task_id][init_state_id])
-        if self.grasp is None and self.target_body is not None:
-            self.grasp = GraspGeometry.measure(self.model, self.data, self.target_body, self.plate_body, **BOWL_GRASP)
         if self.config.fast_render:
             self._speed_up_rendering()
         self._range_centres = self.data.qpos[self._joints].copy()
@@ -218,6 +216,15 @@ class LiberoSim:
         bodies = [fixture.root_body for fixture in self._env.env.fixtures_dict.values()]
         ids = [self.model.body(name).id for name in bodies]
         return bodies, self.model.body_pos[ids].copy(), self.model.body_quat[ids].copy()
+
+    def _measured_grasp(self) -> GraspGeometry | None:
+        """The bowl's and the plate's geometry, measured on the task's init state 0, whichever init state an episode
+        starts from: measured on another, it differs in the last bits, and the expert's plans (contact-rich from
+        there on) with it, so an episode would depend on which one the process saw first."""
+        if self.target_body is None:
+            return None
+        self._env.set_init_state(self._init_states[self.task_id][0])
+        return GraspGeometry.measure(self.model, self.data, self.target_body, self.plate_body, **BOWL_GRASP)
 
     def _place_fixtures(self) -> None:
         bodies, positions, orientations = self._fixture_poses
