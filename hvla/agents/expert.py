@@ -8,7 +8,6 @@ health-aware expert plans with the degraded arm; the health-blind one runs the n
 
 import dataclasses
 import json
-import sys
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,7 +81,7 @@ class ExpertConfig:
 
 def _code_digest() -> str:
     """Eight hex digits naming the expert's code: this module and its planner's, as the files are now."""
-    source = b"".join(Path(module.__file__).read_bytes() for module in (sys.modules[__name__], planner))
+    source = b"".join(Path(path).read_bytes() for path in (__file__, planner.__file__))
     return f"{zlib.crc32(source):08x}"
 
 
