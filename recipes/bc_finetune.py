@@ -9,6 +9,7 @@
     python recipes/bc_finetune.py --dagger.rounds 0       # the default method without its DAgger rounds
     python recipes/bc_finetune.py --data.execution_noise 0.3   # record the data with DART noise as well
     python recipes/bc_finetune.py --dagger.policy_first true   # DAgger labels only where the model fails alone
+    python recipes/bc_finetune.py --env.name libero --base outputs/pretrain_libero/model   # on LIBERO-Spatial (docs/libero.md)
     python recipes/bc_finetune.py --help                  # every setting (hvla/configs/bc_finetune.py)
     torchrun --nproc_per_node 8 recipes/bc_finetune.py    # DDP over 8 GPUs (docs/paper_scale.md)
 
@@ -75,24 +76,25 @@ def main(config: BCFinetuneConfig) -> None:
         with main_process_first():
             data = config.data.path or ensure_dataset(
                 finetune_data_root(config.data.episodes_per_cell, config.data.healthy_per_task, config.data.execution_noise,
-                                   config.base if config.data.policy_first else None, config.data.random_specs()),
+                                   config.base if config.data.policy_first else None, config.data.random_specs(), config.env),
                 config.data.plan(),
-                PolicyFirstEpisodes(config.base, device=config.train.device, precision=config.train.precision)
-                if config.data.policy_first else ExpertEpisodes(),
+                PolicyFirstEpisodes(config.base, backend=config.env, device=config.train.device, precision=config.train.precision)
+                if config.data.policy_first else ExpertEpisodes(backend=config.env),
                 workers=config.workers,
             )
             dataset = open_training_dataset(data, features=config.data.features)
             replay = [open_training_dataset(path, features=config.data.features) for path in config.data.extra_paths]
             if config.data.healthy_replay_per_task:
                 replay.append(open_training_dataset(ensure_dataset(
-                    healthy_data_root(config.data.healthy_replay_per_task, 0, 0.0), config.data.replay_plan(), ExpertEpisodes(),
+                    healthy_data_root(config.data.healthy_replay_per_task, 0, 0.0, config.env), config.data.replay_plan(),
+                    ExpertEpisodes(backend=config.env),
                     workers=config.workers,
                 )))
         if world.is_main:
             print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
         result = fine_tune(config.base, [dataset, *replay], method, config.train, config.output, config.logger)
         result = dagger(config.base, dataset, config.data.clean_plan(), result, method, config.dagger, config.train,
-                        config.output, config.workers, config.logger, replay=replay)
+                        config.output, config.workers, config.logger, replay=replay, backend=config.env)
     if not world.is_main:
         return
     print(f"the health-conditioned model: {result.model_dir}")
@@ -106,9 +108,10 @@ def main(config: BCFinetuneConfig) -> None:
     grid = {
         "conditions": paper_conditions(evaluation.joints, PAPER_WEAKNESS_LEVELS), "workers": evaluation.workers,
         "episodes_per_cell": evaluation.episodes_per_cell, "first_init_state": evaluation.first_init_state,
+        "backend": config.env,
     }
     ours = evaluate_grid([evaluation.agent(result.model_dir, "health-conditioned")], out=out, **grid)
-    base_dir = base_evaluation_dir(config.base, evaluation.execute_steps)
+    base_dir = base_evaluation_dir(config.base, evaluation.execute_steps, config.env)
     base_records = evaluate_grid([evaluation.agent(config.base, "base")], out=base_dir, **grid)
     base_records = base_records[base_records["model"] == "base"].merge(ours[["task", "condition", "episode"]])
     records = pd.concat([base_records, ours], ignore_index=True)

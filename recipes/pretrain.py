@@ -12,6 +12,7 @@ it first records healthy expert episodes from the training init states (cached u
     python recipes/pretrain.py --train "include recipes/configs/train/paper.yaml" --data.path /path/to/dataset   # the paper's optimiser
     python recipes/pretrain.py --data.path /path/to/libero_spatial --data.features "include recipes/configs/features/libero.yaml" \
         --data.features.image_size 128 --eval.episodes_per_cell 0   # on LeRobot's LIBERO data (docs/data.md)
+    python recipes/pretrain.py --env.name libero --output outputs/pretrain_libero   # on LIBERO-Spatial (docs/libero.md)
     python recipes/pretrain.py --help                            # every setting (hvla/configs/pretrain.py)
     torchrun --nproc_per_node 8 recipes/pretrain.py --data.path /path/to/dataset   # DDP over 8 GPUs (docs/paper_scale.md)
 
@@ -54,8 +55,8 @@ def main(config: PretrainConfig) -> None:
     with process_group(config.train.device) as world:
         with main_process_first():
             root = data.path or ensure_dataset(
-                healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise),
-                data.plan(), ExpertEpisodes(), workers=config.workers,
+                healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise, config.env),
+                data.plan(), ExpertEpisodes(backend=config.env), workers=config.workers,
             )
             dataset = open_training_dataset(root, features=data.features)
         if config.init is None:
@@ -74,7 +75,7 @@ def main(config: PretrainConfig) -> None:
         records = evaluate_grid(
             [evaluation.agent(result.model_dir, "base")], paper_conditions(evaluation.joints), out,
             episodes_per_cell=evaluation.episodes_per_cell, workers=evaluation.workers,
-            first_init_state=evaluation.first_init_state,
+            first_init_state=evaluation.first_init_state, backend=config.env,
         )
         per_task = records.groupby("task")["success"].mean().mul(100).round(1)
         print("success per task (%):", per_task.to_dict())

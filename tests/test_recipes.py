@@ -1,7 +1,10 @@
 """The recipes' configurations and the library pieces they wire: what runs when no flag is given."""
 
 import dataclasses
+import importlib.util
+import runpy
 from pathlib import Path
+from types import SimpleNamespace
 
 import pandas as pd
 import pytest
@@ -15,13 +18,20 @@ from hvla.data.caching import (
     checkpoint_id,
     expert_labelled_data_root,
     finetune_data_root,
+    healthy_data_root,
 )
+from hvla.envs import EnvBackend
+from hvla.envs import arm_env as arm_env_module
 from hvla.evaluation.stats import DEGRADED_POOL, differences_beyond_noise
 from hvla.modules import PAPER_TRAINABLE_GROUPS, HealthConditionedVLA
 from hvla.trainers import RefineConfig, TrainConfig, export_model
+from hvla.trainers.dagger import DaggerConfig, MethodConfig
 from hvla.trainers.residual import ResidualPPOConfig
 
-PRESETS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+PRESETS = RECIPES / "configs"
+HAS_LIBERO = importlib.util.find_spec("libero") is not None
+dagger_module = importlib.import_module("hvla.trainers.dagger")
 
 
 def test_bc_finetune_default_method_is_the_residual_with_two_dagger_rounds():
@@ -128,6 +138,54 @@ def test_cache_names_follow_the_plan_and_the_checkpoint(tmp_path):
     data = finetune_data_root(1, 5)
     assert expert_labelled_data_root(data, SHIPPED_BASE, 0.5) != expert_labelled_data_root(data, other, 0.5)
     assert expert_labelled_data_root(data, SHIPPED_BASE, 0.5) != expert_labelled_data_root(data, SHIPPED_BASE, 0.5, policy_first=True)
+
+
+def test_cache_names_follow_the_backend():
+    libero = EnvBackend("libero") if HAS_LIBERO else None
+    assert healthy_data_root(30, 0, 0.0).name.startswith("healthy_30_expert")  # our suite's caches keep their names
+    assert finetune_data_root(1, 5).name.startswith("finetune_expert")
+    assert base_evaluation_dir(SHIPPED_BASE, None).name.startswith("base_")
+    if libero is None:
+        return
+    fast = EnvBackend("libero", fast_render=True)
+    assert healthy_data_root(30, 0, 0.0, libero).name == "libero_" + healthy_data_root(30, 0, 0.0).name
+    assert healthy_data_root(30, 0, 0.0, fast).name == "libero_fast_" + healthy_data_root(30, 0, 0.0).name
+    assert finetune_data_root(1, 5, backend=libero).name == "libero_" + finetune_data_root(1, 5).name
+    assert base_evaluation_dir(SHIPPED_BASE, None, libero).name == "libero_" + base_evaluation_dir(SHIPPED_BASE, None).name
+
+
+def test_the_libero_backend_without_libero_is_refused_when_configured(monkeypatch):
+    monkeypatch.setattr(arm_env_module.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(SystemExit, match="needs LIBERO"):
+        parse_config(PretrainConfig, ["--env.name", "libero"])
+
+
+class _Recorded(Exception):
+    """Raised by a stand-in for ``ensure_dataset``: the test stops where the recording would start."""
+
+
+@pytest.mark.skipif(not HAS_LIBERO, reason="the LIBERO backend needs the libero extra")
+def test_pretrain_bc_finetune_and_dagger_record_on_the_configured_backend(tmp_path, monkeypatch):
+    recordings = []
+
+    def record(root, plan, episodes, workers):
+        recordings.append((root, episodes))
+        raise _Recorded
+
+    flags = ["--env.name", "libero", "--output", str(tmp_path)]
+    for recipe, config in (("pretrain.py", parse_config(PretrainConfig, flags)),
+                           ("bc_finetune.py", parse_config(BCFinetuneConfig, flags))):
+        main = runpy.run_path(str(RECIPES / recipe))["main"]
+        monkeypatch.setitem(main.__globals__, "ensure_dataset", record)
+        with pytest.raises(_Recorded):
+            main(config)
+    monkeypatch.setattr(dagger_module, "ensure_dataset", record)
+    with pytest.raises(_Recorded):
+        dagger_module.dagger(SHIPPED_BASE, SimpleNamespace(root=tmp_path / "libero_data"), [],
+                             SimpleNamespace(model_dir=SHIPPED_BASE), MethodConfig(), DaggerConfig(rounds=1),
+                             TrainConfig(), tmp_path, backend=EnvBackend("libero"))
+    assert [root.name.split("_")[0] for root, _ in recordings] == ["libero"] * 3
+    assert [episodes.backend for _, episodes in recordings] == [EnvBackend("libero")] * 3
 
 
 def test_bc_finetune_random_episodes_join_the_plan_dagger_replays_and_name_the_cache():

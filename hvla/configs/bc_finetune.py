@@ -12,6 +12,7 @@ from hvla.data.collection import (
     random_plan,
     with_execution_noise,
 )
+from hvla.envs import EnvBackend
 from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
 from hvla.trainers.bc import TrainConfig
 from hvla.trainers.dagger import DaggerConfig, MethodConfig
@@ -114,6 +115,9 @@ class BCFinetuneConfig:
     method: MethodConfig = field(default_factory=MethodConfig)
     train: FinetuneTrainConfig = field(default_factory=FinetuneTrainConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
+    # The simulator that records, drives DAgger and plays the evaluation (--env.name libero: LIBERO-Spatial,
+    # with a LIBERO base).
+    env: EnvBackend = field(default_factory=EnvBackend)
     eval: EvalConfig = field(default_factory=EvalConfig)
     # Where the model, its DAgger rounds and the evaluation go.
     output: Path = Path("outputs/finetune")

@@ -6,6 +6,7 @@ from pathlib import Path
 from hvla.configs import EvalConfig, require
 from hvla.data import FeatureMap
 from hvla.data.collection import EpisodeSpec, healthy_plan, with_execution_noise
+from hvla.envs import EnvBackend
 from hvla.envs.tasks import check_init_states
 from hvla.trainers.bc import TrainConfig
 
@@ -71,6 +72,8 @@ class PretrainConfig:
     # Start from this base model (weights and normalisation; null: a fresh compact model).
     init: Path | None = None
     train: PretrainTrainConfig = field(default_factory=PretrainTrainConfig)
+    # The simulator that records the demonstrations and plays the evaluation (--env.name libero: LIBERO-Spatial).
+    env: EnvBackend = field(default_factory=EnvBackend)
     eval: PretrainEvalConfig = field(default_factory=PretrainEvalConfig)
     # Where the run goes (the model: <output>/model).
     output: Path = Path("outputs/pretrain")

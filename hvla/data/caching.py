@@ -13,6 +13,7 @@ from pathlib import Path
 
 from hvla.agents.expert import expert_version
 from hvla.data.collection import EpisodeSpec
+from hvla.envs import EnvBackend
 
 DATA_CACHE = Path("outputs/data")
 EVAL_CACHE = Path("outputs/eval")
@@ -27,9 +28,17 @@ def checkpoint_id(checkpoint: Path) -> str:
     return hashlib.sha256(manifest.read_bytes()).hexdigest()[:12]
 
 
-def healthy_data_root(clean_per_task: int, noisy_per_task: int, noise: float) -> Path:
+def backend_prefix(backend: EnvBackend) -> str:
+    """What a cache name starts with for episodes of ``backend``: nothing for our suite, ``libero_``
+    (``libero_fast_`` with ``fast_render``) for LIBERO-Spatial."""
+    if backend == EnvBackend():
+        return ""
+    return f"{backend.name}_" + ("fast_" if backend.fast_render else "")
+
+
+def healthy_data_root(clean_per_task: int, noisy_per_task: int, noise: float, backend: EnvBackend = EnvBackend()) -> Path:
     """The pretraining data: healthy expert demonstrations, clean and with DART noise."""
-    name = f"healthy_{clean_per_task}_expert{expert_version()}"
+    name = f"{backend_prefix(backend)}healthy_{clean_per_task}_expert{expert_version()}"
     if noisy_per_task > 0:
         name += f"_dart_{noisy_per_task}x{noise:g}"
     return DATA_CACHE / name
@@ -41,10 +50,11 @@ def finetune_data_root(
     execution_noise: float = 0.0,
     policy_first: Path | None = None,
     random_specs: Sequence[EpisodeSpec] = (),
+    backend: EnvBackend = EnvBackend(),
 ) -> Path:
     """The fine-tuning data: one directory per plan and expert version (and per base, for policy-first data);
     ``random_specs`` (a random plan's episodes) are named by their count and a hash of the specs."""
-    name = f"finetune_expert{expert_version()}"
+    name = f"{backend_prefix(backend)}finetune_expert{expert_version()}"
     if (episodes_per_cell, healthy_per_task) != (1, 5):
         name += f"_{episodes_per_cell}per_cell_{healthy_per_task}healthy"
     if random_specs:
@@ -63,8 +73,8 @@ def expert_labelled_data_root(data: Path, driver: Path, expert_share: float, pol
     return DATA_CACHE / f"{Path(data).name}_{kind}{expert_share:g}_{checkpoint_id(driver)}"
 
 
-def base_evaluation_dir(base: Path, execute_steps: int | None) -> Path:
+def base_evaluation_dir(base: Path, execute_steps: int | None, backend: EnvBackend = EnvBackend()) -> Path:
     """The frozen base's evaluation episodes: every fine-tuning run of the same base (and re-planning)
     compares against the same episodes, played once."""
-    name = f"base_{checkpoint_id(base)}" + (f"_execute{execute_steps}" if execute_steps else "")
+    name = f"{backend_prefix(backend)}base_{checkpoint_id(base)}" + (f"_execute{execute_steps}" if execute_steps else "")
     return EVAL_CACHE / "bc_finetune" / name

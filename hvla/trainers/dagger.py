@@ -22,6 +22,7 @@ from hvla.data import TrainingDataset, open_training_dataset
 from hvla.data.caching import expert_labelled_data_root
 from hvla.data.collection import EpisodeSpec, ensure_dataset
 from hvla.distributed import current_world, main_process_first
+from hvla.envs import EnvBackend
 from hvla.modules import HealthConditionedVLA
 from hvla.objectives import out_of_range_targets
 from hvla.trainers.bc import TrainConfig, TrainResult, train
@@ -107,8 +108,10 @@ def dagger(
     workers: int = 1,
     logger_type: str = "csv",
     replay: Sequence[TrainingDataset] = (),
+    backend: EnvBackend = EnvBackend(),
 ) -> TrainResult:
-    """``config.rounds`` DAgger rounds after ``first`` (the model trained on ``data`` and ``replay``); returns the last.
+    """``config.rounds`` DAgger rounds after ``first`` (the model trained on ``data`` and ``replay``), the
+    rollouts played on ``backend``; returns the last.
 
     Every round trains on ``data``, the ``replay`` datasets (e.g. healthy demonstrations) and all rounds' rollouts.
     """
@@ -116,7 +119,8 @@ def dagger(
     datasets = [data, *replay]
     result = first
     for round_index in range(1, config.rounds + 1):
-        on_device = {"device": train_config.device, "precision": train_config.precision}  # the driving model's inference
+        # The driving model's inference, and the simulator.
+        on_device = {"device": train_config.device, "precision": train_config.precision, "backend": backend}
         labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share, **on_device)
         episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **on_device) if config.policy_first else labelled
         root = expert_labelled_data_root(data.root, result.model_dir, config.expert_share, config.policy_first)
