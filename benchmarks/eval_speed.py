@@ -7,6 +7,7 @@ process) and ``process`` workers, after a warm-up episode per worker (spawn, env
 build), so the rates are steady-state; the recipe's own figures include start-up.
 
     python benchmarks/eval_speed.py [--workers 2] [--tasks 0 1 2 3] [--episodes 2]
+    python benchmarks/eval_speed.py --env libero [--fast-render]     # on LIBERO-Spatial (the libero extra)
 
 Projections, for the paper protocol's 2,900 episodes per model: at the measured episodes/s
 (this grid's mix of episode lengths); on idle cores, from the workers' CPU time per episode
@@ -23,7 +24,7 @@ from pathlib import Path
 import torch
 
 import hvla  # noqa: F401  (headless rendering)
-from hvla.envs import MAX_EPISODE_STEPS
+from hvla.envs import ENV_BACKENDS, MAX_EPISODE_STEPS, EnvBackend
 from hvla.evaluation import CheckpointAgent, Condition, ExpertAgent, evaluate, grid_episodes, make_executor
 from hvla.modules import HealthConditionedVLA, HealthVLAConfig
 
@@ -36,7 +37,10 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", type=int, default=[0, 1, 2, 3])
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cell")
     parser.add_argument("--episodes-per-job", type=int, default=4)
+    parser.add_argument("--env", choices=ENV_BACKENDS, default="mujoco", help="the simulator")
+    parser.add_argument("--fast-render", action="store_true", help="LIBERO only: shadows, reflections, multisampling off")
     args = parser.parse_args()
+    backend = EnvBackend(args.env, args.fast_render)
     conditions = [Condition(), Condition.single(1, 0.5), Condition.single(3, 0.5)]
     episodes = grid_episodes(conditions, args.tasks, args.episodes)
 
@@ -45,7 +49,7 @@ def main() -> None:
         torch.manual_seed(0)
         HealthConditionedVLA(HealthVLAConfig()).save_pretrained(scratch / "default")
         agents = [CheckpointAgent(scratch / "default", "default-vla"), ExpertAgent(health_aware=True)]
-        print(f"{len(episodes)} episodes per agent ({len(args.tasks)} tasks x {len(conditions)} conditions x "
+        print(f"{backend}: {len(episodes)} episodes per agent ({len(args.tasks)} tasks x {len(conditions)} conditions x "
               f"{args.episodes}), {os.cpu_count()} cores, load average before: {os.getloadavg()[0]:.1f}")
         print()
         print("| agent | executor | workers | episodes | env steps | episodes/s | env steps/s | CPU ms/step "
@@ -57,10 +61,10 @@ def main() -> None:
                 for agent in agents:
                     warm_up = grid_episodes([Condition()], args.tasks[:1], workers, run_seed=1)
                     warm_out = scratch / f"warm-{executor_name}"
-                    evaluate([agent], warm_up, warm_out, executor, MAX_EPISODE_STEPS, 1, progress=False)
+                    evaluate([agent], warm_up, warm_out, executor, MAX_EPISODE_STEPS, 1, progress=False, backend=backend)
                     (stats,) = evaluate(
                         [agent], episodes, scratch / f"run-{executor_name}", executor, MAX_EPISODE_STEPS,
-                        args.episodes_per_job, progress=False,
+                        args.episodes_per_job, progress=False, backend=backend,
                     )
                     cpu_per_step = stats.cpu_s / stats.env_steps
                     worst_idle = PAPER_EPISODES * MAX_EPISODE_STEPS * cpu_per_step / workers
