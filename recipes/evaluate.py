@@ -10,6 +10,8 @@
     python recipes/evaluate.py --executor submitit --submitit_cluster slurm --workers 64 \\
         --submitit_option "[slurm_partition=cpu]" --checkpoint "[ours=...]"             # on Slurm
     python recipes/evaluate.py --report_only true --out outputs/eval   # tables and plots again
+    python recipes/evaluate.py --env.name libero --checkpoint "[base=BASE, ours=OURS]" \\
+        --beside_paper "[base=baseline, ours=ours]"                 # beside the paper's Tables 1-3
     python recipes/evaluate.py --help                                  # every setting (hvla/configs/evaluate.py)
 
 The paper's grid: 10 tasks x (healthy + J0..J6 at w in {0.3, 0.5, 0.7, 0.9}) x 10 episodes
@@ -85,12 +87,22 @@ def report(config: EvaluateConfig, agents: list[Agent]) -> None:
         raise SystemExit(f"baseline {baseline!r} has no records in {config.out}; recorded models: {recorded}")
     models = [baseline] + [m for m in recorded if m != baseline]
     start = time.perf_counter()
-    written = write_report(records, config.out, models, config.levels, config.joints)
+    written = write_report(records, config.out, models, config.levels, config.joints, config.paper_pairs())
     print(f"report ({time.perf_counter() - start:.1f} s): {len(written)} files under {config.out}, e.g. {written[0]}")
+
+
+def check_paper_models(config: EvaluateConfig, agents: list[Agent]) -> None:
+    """Every --beside_paper model is evaluated now or already recorded under --out (checked before playing)."""
+    path = config.out / RECORDS_FILE
+    known = {agent.name for agent in agents} | (set(read_records(path)["model"]) if path.is_file() else set())
+    unknown = sorted(set(config.paper_pairs()) - known)
+    if unknown:
+        raise SystemExit(f"--beside_paper names {unknown}, neither evaluated now nor recorded in {path}; models: {sorted(known)}")
 
 
 def main(config: EvaluateConfig) -> None:
     agents = config.agents()
+    check_paper_models(config, agents)
     if not config.report_only:
         run(config, agents)
     report(config, agents)

@@ -56,6 +56,7 @@ FLAG_MATRIX = [
     (EvaluateConfig, ["--expert", "[aware]", "--tasks", "[10]"], "--tasks"),
     (EvaluateConfig, ["--expert", "[aware]", "--video_cells", "[0:J9-w0.5]"], "--video_cells"),
     (EvaluateConfig, ["--expert", "[aware]", "--submitit_option", "[partition]"], "--submitit_option"),
+    (EvaluateConfig, ["--expert", "[aware]", "--beside_paper", "[expert-aware=expert]"], "--beside_paper"),
     (EvaluateConfig, [], "nothing to evaluate"),
     (EvaluateConfig, ["--expert", "[aware]", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),
     (CollectConfig, ["--policy", "checkpoints/base", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),

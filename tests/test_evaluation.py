@@ -20,9 +20,12 @@ from hvla.evaluation import (
     Condition,
     EpisodeRunner,
     ExpertAgent,
+    beside_the_paper,
+    beside_the_paper_markdown,
     comparison_table,
     episode_seed,
     evaluate,
+    fisher_exact_p,
     grid_episodes,
     keep_or_discard,
     make_executor,
@@ -30,6 +33,7 @@ from hvla.evaluation import (
     onset_conditions,
     paired_by_suite,
     paired_differences,
+    paper_cells,
     paper_conditions,
     per_joint_table,
     read_records,
@@ -184,9 +188,10 @@ def test_paired_differences_pair_the_same_episodes():
 def test_tables_say_what_the_records_hold(tiny_run):
     out, _ = tiny_run
     records = read_records(out / RECORDS_FILE)
-    written = write_report(records, out, ["expert-aware", "tiny"], levels=[0.5], joints=[3])
+    written = write_report(records, out, ["expert-aware", "tiny"], levels=[0.5], joints=[3], beside_paper={"tiny": "ours"})
     for name in ["per_joint_expert-aware", "per_joint_tiny", "comparison", "per_task"]:
         assert out / "tables" / f"{name}.md" in written and out / "tables" / f"{name}.tex" in written
+    assert {out / "tables" / "beside_paper_tiny.md", out / "tables" / "beside_paper_tiny_per_task.csv"} <= set(written)
     paired = pd.read_csv(out / "tables" / "paired_tiny_vs_expert-aware.csv").set_index("condition")
     assert paired.loc["J3-w0.5", "baseline_successes"] == records.query("model == 'expert-aware' and condition == 'J3-w0.5'")["success"].sum()
 
@@ -484,3 +489,49 @@ def test_keep_or_discard_keeps_only_a_significant_gain_that_spares_the_healthy_a
     hurts_healthy = keep_or_discard(_paired({**better, "healthy": [True, False]}, start))
     assert not hurts_healthy.keep and "healthy 2 -> 1 of 2" in hurts_healthy.reason
     assert not keep_or_discard(_paired({"healthy": [True]}, {"healthy": [True]})).keep
+
+
+#: The paper's Tables 1 (its baseline) and 2 (its model), as printed: success (%) at w = 0.3, 0.5, 0.7, 0.9.
+PAPER_TABLE_1 = {0: [100, 100, 97.5, 100], 1: [45, 15, 0, 0], 2: [95, 97.5, 87.5, 72.5], 3: [42.5, 0, 0, 0],
+                 4: [97.5] * 4, 5: [100, 95, 65, 67.5], 6: [100, 97.5, 90, 72.5]}
+PAPER_TABLE_2 = {0: [91, 86, 72, 71], 1: [89, 22, 2, 0], 2: [96, 94, 85, 83], 3: [39, 34, 3, 0],
+                 4: [97, 90, 95, 89], 5: [90, 86, 82, 79], 6: [71, 78, 79, 82]}
+
+
+def test_the_papers_per_task_table_averages_to_its_tables_1_and_2():
+    cells = paper_cells()
+    assert len(cells) == 2 * 10 * 29 and set(cells["episodes"]) == {4, 10}
+    rates = cells.groupby(["model", "condition"])["successes"].sum() / cells.groupby(["model", "condition"])["episodes"].sum()
+    for model, table, healthy in (("baseline", PAPER_TABLE_1, 97.5), ("ours", PAPER_TABLE_2, 99.0)):
+        assert 100 * rates[model, "healthy"] == pytest.approx(healthy)
+        for joint, row in table.items():
+            got = [100 * rates[model, Condition.single(joint, w).name] for w in (0.3, 0.5, 0.7, 0.9)]
+            assert got == pytest.approx(row), (model, joint)
+
+
+def test_fisher_exact_p_of_two_independent_rates():
+    assert fisher_exact_p(3, 10, 9, 10) == pytest.approx(0.019766, abs=1e-5)  # the textbook 2x2 table
+    assert fisher_exact_p(9, 10, 3, 10) == pytest.approx(fisher_exact_p(3, 10, 9, 10))
+    assert fisher_exact_p(5, 10, 10, 20) == pytest.approx(1.0) and fisher_exact_p(0, 40, 0, 4) == 1.0
+    with pytest.raises(ValueError, match="successes <= episodes"):
+        fisher_exact_p(5, 4, 1, 4)
+
+
+def test_beside_the_paper_counts_only_the_tasks_and_conditions_both_sides_have():
+    rows = [("ours", 0, "healthy", k, True) for k in range(4)]
+    rows += [("ours", 0, "J1-w0.3", k, k < 3) for k in range(4)] + [("ours", 1, "J1-w0.3", k, False) for k in range(4)]
+    records = pd.DataFrame(rows, columns=["model", "task", "condition", "episode", "success"])
+    table = beside_the_paper(records, "ours", "baseline").set_index("condition")
+    # The paper's baseline on tasks 0 and 1 at J1 w=0.3: 25% and 0% of 4 episodes each.
+    assert table.loc["J1-w0.3", ["successes", "episodes", "paper_successes", "paper_episodes"]].tolist() == [3, 8, 1, 8]
+    assert table.loc["healthy", ["paper_successes", "paper_episodes"]].tolist() == [8, 8]
+    assert table.loc[DEGRADED_POOL, "paper_episodes"] == 8 and list(table.index)[-1] == DEGRADED_POOL
+    assert table.loc["J1-w0.3", "p_value"] == pytest.approx(fisher_exact_p(3, 8, 1, 8))
+    per_task = beside_the_paper(records, "ours", "ours", by=("task", "condition")).set_index(["task", "condition"])
+    assert per_task.loc[(0, "J1-w0.3"), ["paper_successes", "paper_episodes"]].tolist() == [9, 10]
+    assert per_task.loc[(1, "J1-w0.3"), "beyond_noise"]  # 0 of 4 against the paper's 10 of 10
+    assert "| J1-w0.3 | 37.5% (3/8) |" in beside_the_paper_markdown(table.reset_index(), "ours", "baseline")
+    with pytest.raises(ValueError, match="unknown paper model"):
+        beside_the_paper(records, "ours", "expert")
+    with pytest.raises(ValueError, match="no records of 'base'"):
+        beside_the_paper(records, "base", "baseline")

@@ -25,6 +25,7 @@ from hvla.evaluation import (
     with_health_sources,
 )
 from hvla.evaluation.grid import cell_init_states
+from hvla.evaluation.paper import PAPER_EPISODES
 from hvla.health import NUM_JOINTS
 
 
@@ -84,6 +85,9 @@ class EvaluateConfig:
     video_cells: list[str] = field(default_factory=list)
     # Only rebuild the tables and plots from the records.
     report_only: bool = False
+    # MODEL=PAPER_MODEL: a model's tables beside the paper's published ones (hvla/evaluation/paper.py), PAPER_MODEL
+    # baseline (its VLA-Adapter base) or ours (its health-conditioned model), e.g. "[base=baseline, ours=ours]".
+    beside_paper: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.first_init_state is None:
@@ -110,6 +114,7 @@ class EvaluateConfig:
         self.submitit_options()
         self.filmed_cells()
         self.agents()
+        self.paper_pairs()
         on_train_split = sorted(set(cell_init_states(self.episodes, self.first_init_state)) - set(EVAL_INIT_STATES))
         if self.checkpoint and on_train_split:
             warnings.warn(
@@ -147,6 +152,16 @@ class EvaluateConfig:
                     f"--video_cells {cell!r}: expected TASK:CONDITION, task in {self.tasks}, one of {sorted(names)}")
             parsed.add((int(task), condition))
         return parsed
+
+    def paper_pairs(self) -> dict[str, str]:
+        """Our model -> the paper's model, from ``beside_paper``."""
+        pairs = {}
+        for pair in self.beside_paper:
+            model, sep, paper_model = pair.partition("=")
+            require(bool(sep and model) and paper_model in PAPER_EPISODES,
+                    f"--beside_paper {pair!r}: expected MODEL=PAPER_MODEL, PAPER_MODEL one of {sorted(PAPER_EPISODES)}")
+            pairs[model] = paper_model
+        return pairs
 
     def submitit_options(self) -> dict:
         parsed = {}

@@ -10,7 +10,8 @@ Pieces, in the order a run uses them (``recipes/evaluate.py`` puts them together
 - :mod:`~hvla.evaluation.executors`: where jobs run (``inline``, ``process``, ``submitit``, ``ray``);
 - :mod:`~hvla.evaluation.records`: the append-only ``episodes.csv`` and ``run.json`` (resume);
 - :mod:`~hvla.evaluation.protocol`: :func:`evaluate` (resumable run) and :func:`write_report`;
-- :mod:`~hvla.evaluation.stats`, :mod:`~hvla.evaluation.tables`, :mod:`~hvla.evaluation.plots`.
+- :mod:`~hvla.evaluation.stats`, :mod:`~hvla.evaluation.tables`, :mod:`~hvla.evaluation.plots`;
+- :mod:`~hvla.evaluation.paper`: the paper's published Tables 1-3, and a model's records beside them.
 """
 
 from hvla.evaluation.agents import (
@@ -35,6 +36,7 @@ from hvla.evaluation.grid import (
     onset_conditions,
     paper_conditions,
 )
+from hvla.evaluation.paper import PAPER_EPISODES, beside_the_paper, beside_the_paper_markdown, paper_cells
 from hvla.evaluation.protocol import RunStats, agent_ids, evaluate, evaluate_grid, write_report
 from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, agent_id, latest_agents, read_records
 from hvla.evaluation.runner import EpisodeRunner, EvalJob, run_job, write_rollout_video
@@ -44,6 +46,7 @@ from hvla.evaluation.stats import (
     Decision,
     cell_summary,
     differences_beyond_noise,
+    fisher_exact_p,
     keep_or_discard,
     mcnemar_exact_p,
     paired_by_suite,
@@ -86,6 +89,11 @@ __all__ = [
     "between_conditions",
     "cell_summary",
     "mcnemar_exact_p",
+    "fisher_exact_p",
+    "PAPER_EPISODES",
+    "paper_cells",
+    "beside_the_paper",
+    "beside_the_paper_markdown",
     "paired_by_suite",
     "paired_differences",
     "comparison_table",

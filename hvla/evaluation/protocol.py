@@ -9,7 +9,7 @@ Wilson intervals and the heatmaps.
 
 import dataclasses
 import time
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,6 +20,7 @@ from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, EnvBackend
 from hvla.evaluation.agents import Agent
 from hvla.evaluation.executors import Executor, make_executor, run_jobs
 from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
+from hvla.evaluation.paper import beside_the_paper, beside_the_paper_markdown
 from hvla.evaluation.plots import condition_order, joint_weakness_matrix, plot_heatmap, task_condition_matrix
 from hvla.evaluation.records import (
     RECORDS_FILE,
@@ -195,11 +196,14 @@ def write_report(
     models: Sequence[str],
     levels: Sequence[float],
     joints: Sequence[int],
+    beside_paper: Mapping[str, str] | None = None,
 ) -> list[Path]:
     """Tables (``models[0]`` is the baseline), ``cells.csv`` and heatmaps under ``out``; returns the files written.
 
     Each model is its latest agent (see :func:`~hvla.evaluation.records.latest_agents`); captions
-    and ``cells.csv`` name its agent id (``run.json`` says what it is).
+    and ``cells.csv`` name its agent id (``run.json`` says what it is). ``beside_paper`` (our model ->
+    the paper's, see :mod:`~hvla.evaluation.paper`) adds ``beside_paper_<model>.md`` (per condition)
+    and ``beside_paper_<model>_per_task.csv``.
     """
     records = records[records["model"].isin(models)]
     if records.empty:
@@ -232,6 +236,16 @@ def write_report(
             path = tables / f"paired_suites_{model}_vs_{models[0]}.csv"
             paired_by_suite(records, model, models[0], suites).to_csv(path, index=False)
             written.append(path)
+
+    for model, paper_model in (beside_paper or {}).items():
+        table = beside_the_paper(records, model, paper_model)
+        path = tables / f"beside_paper_{model}.md"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(f"{model} ({ids[model]}) beside the paper's {paper_model}, pooled over tasks\n\n"
+                        + beside_the_paper_markdown(table, model, paper_model))
+        per_task = tables / f"beside_paper_{model}_per_task.csv"
+        beside_the_paper(records, model, paper_model, by=("task", "condition")).to_csv(per_task, index=False)
+        written += [path, per_task]
 
     summary = pd.concat(
         [

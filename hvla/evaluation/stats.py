@@ -63,6 +63,23 @@ def mcnemar_exact_p(only_model: int, only_baseline: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def fisher_exact_p(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> float:
+    """Two-sided Fisher's exact p-value for two independent success rates (unpaired episodes, e.g. ours
+    against a published number): the probability, given the pooled successes, of a split between the two
+    no likelier than the one observed (hypergeometric)."""
+    for successes, episodes in ((successes_a, episodes_a), (successes_b, episodes_b)):
+        if episodes < 1 or not 0 <= successes <= episodes:
+            raise ValueError(f"need 0 <= successes <= episodes and episodes >= 1, got {successes} of {episodes}")
+    total = successes_a + successes_b
+
+    def probability(k: int) -> float:
+        return math.comb(episodes_a, k) * math.comb(episodes_b, total - k) / math.comb(episodes_a + episodes_b, total)
+
+    observed = probability(successes_a)
+    splits = range(max(0, total - episodes_b), min(total, episodes_a) + 1)
+    return min(1.0, sum(p for p in map(probability, splits) if p <= observed * (1 + 1e-9)))
+
+
 #: The pooled row of :func:`paired_differences`: every condition but the healthy one.
 DEGRADED_POOL = "degraded (all)"
 
