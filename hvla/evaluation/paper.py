@@ -18,7 +18,7 @@ from hvla.evaluation.stats import DEGRADED_POOL, cell_summary, fisher_exact_p
 PAPER_EPISODES = {"baseline": 4, "ours": 10}
 _PER_TASK = Path(__file__).with_name("paper_per_task.csv")
 _OMITTED = ("J1-w0.9", "J3-w0.9")
-HEALTHY = Condition().name
+_HEALTHY = Condition().name
 
 
 def paper_cells() -> pd.DataFrame:
@@ -50,8 +50,8 @@ def beside_the_paper(
     paper = paper[(paper["model"] == paper_model) & paper["task"].isin(ours["task"].unique())]  # the same tasks as ours
     paper = paper[paper["condition"].isin(ours["condition"].unique())]
     if by == ["condition"]:  # and every degraded condition pooled
-        ours = pd.concat([ours, ours[ours["condition"] != HEALTHY].assign(condition=DEGRADED_POOL)])
-        paper = pd.concat([paper, paper[paper["condition"] != HEALTHY].assign(condition=DEGRADED_POOL)])
+        ours = pd.concat([ours, ours[ours["condition"] != _HEALTHY].assign(condition=DEGRADED_POOL)])
+        paper = pd.concat([paper, paper[paper["condition"] != _HEALTHY].assign(condition=DEGRADED_POOL)])
     paper = paper.groupby(by)[["episodes", "successes"]].sum()
     table = cell_summary(ours, by).set_index(by).join(paper.add_prefix("paper_"), how="inner")
     table["paper_rate"] = table["paper_successes"] / table["paper_episodes"]
