@@ -25,7 +25,7 @@ from hvla.evaluation import (
     with_health_sources,
 )
 from hvla.evaluation.grid import cell_init_states
-from hvla.evaluation.paper import PAPER_EPISODES
+from hvla.evaluation.paper import PAPER_EPISODES_PER_CELL
 from hvla.health import NUM_JOINTS
 
 
@@ -158,8 +158,8 @@ class EvaluateConfig:
         pairs = {}
         for pair in self.beside_paper:
             model, sep, paper_model = pair.partition("=")
-            require(bool(sep and model) and paper_model in PAPER_EPISODES,
-                    f"--beside_paper {pair!r}: expected MODEL=PAPER_MODEL, PAPER_MODEL one of {sorted(PAPER_EPISODES)}")
+            require(bool(sep and model) and paper_model in PAPER_EPISODES_PER_CELL,
+                    f"--beside_paper {pair!r}: expected MODEL=PAPER_MODEL, PAPER_MODEL one of {sorted(PAPER_EPISODES_PER_CELL)}")
             pairs[model] = paper_model
         return pairs
 

@@ -36,7 +36,7 @@ from hvla.evaluation.grid import (
     onset_conditions,
     paper_conditions,
 )
-from hvla.evaluation.paper import PAPER_EPISODES, beside_the_paper, beside_the_paper_markdown, paper_cells
+from hvla.evaluation.paper import PAPER_EPISODES_PER_CELL, beside_the_paper, beside_the_paper_markdown, paper_cells
 from hvla.evaluation.protocol import RunStats, agent_ids, evaluate, evaluate_grid, write_report
 from hvla.evaluation.records import RECORDS_FILE, EpisodeRecord, RecordsFile, agent_id, latest_agents, read_records
 from hvla.evaluation.runner import EpisodeRunner, EvalJob, run_job, write_rollout_video
@@ -90,7 +90,7 @@ __all__ = [
     "cell_summary",
     "mcnemar_exact_p",
     "fisher_exact_p",
-    "PAPER_EPISODES",
+    "PAPER_EPISODES_PER_CELL",
     "paper_cells",
     "beside_the_paper",
     "beside_the_paper_markdown",

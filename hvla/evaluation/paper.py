@@ -15,7 +15,7 @@ from hvla.evaluation.grid import Condition
 from hvla.evaluation.stats import DEGRADED_POOL, cell_summary, fisher_exact_p
 
 #: The paper's models, and the episodes behind each of its (task, condition) cells.
-PAPER_EPISODES = {"baseline": 4, "ours": 10}
+PAPER_EPISODES_PER_CELL = {"baseline": 4, "ours": 10}
 _PER_TASK = Path(__file__).with_name("paper_per_task.csv")
 _OMITTED = ("J1-w0.9", "J3-w0.9")
 _HEALTHY = Condition().name
@@ -27,7 +27,7 @@ def paper_cells() -> pd.DataFrame:
     for condition in _OMITTED:
         wide[condition] = 0
     cells = wide.melt(id_vars=["task", "model"], var_name="condition", value_name="percent")
-    cells["episodes"] = cells["model"].map(PAPER_EPISODES)
+    cells["episodes"] = cells["model"].map(PAPER_EPISODES_PER_CELL)
     cells["successes"] = (cells["percent"] * cells["episodes"] / 100).round().astype(int)
     return cells.drop(columns="percent")
 
@@ -40,8 +40,8 @@ def beside_the_paper(
     paper's episodes, successes and rate, and Fisher's exact p of the two rates (independent episodes).
     ``beyond_noise`` marks p < ``alpha``. The paper's side counts only the tasks and conditions ours has;
     per condition, a last row pools the degraded ones (``DEGRADED_POOL``)."""
-    if paper_model not in PAPER_EPISODES:
-        raise ValueError(f"unknown paper model {paper_model!r}; the paper's: {sorted(PAPER_EPISODES)}")
+    if paper_model not in PAPER_EPISODES_PER_CELL:
+        raise ValueError(f"unknown paper model {paper_model!r}; the paper's: {sorted(PAPER_EPISODES_PER_CELL)}")
     ours = records[records["model"] == model]
     if ours.empty:
         raise ValueError(f"no records of {model!r}; models in the records: {sorted(records['model'].unique())}")

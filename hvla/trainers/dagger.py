@@ -119,10 +119,10 @@ def dagger(
     datasets = [data, *replay]
     result = first
     for round_index in range(1, config.rounds + 1):
-        # The driving model's inference, and the simulator.
-        on_device = {"device": train_config.device, "precision": train_config.precision, "backend": backend}
-        labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share, **on_device)
-        episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **on_device) if config.policy_first else labelled
+        # Where the driving model runs (its inference) and the simulator it drives.
+        playing = {"device": train_config.device, "precision": train_config.precision, "backend": backend}
+        labelled = ExpertLabelledEpisodes(result.model_dir, config.expert_share, **playing)
+        episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **playing) if config.policy_first else labelled
         root = expert_labelled_data_root(data.root, result.model_dir, config.expert_share, config.policy_first)
         with main_process_first():
             datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers)))
