@@ -44,6 +44,7 @@ from hvla.evaluation import (
     wilson_interval,
     write_report,
 )
+from hvla.evaluation.code_version import episode_code_version, source_digest
 from hvla.modules import ActionHeadConfig, CompactBackboneConfig, HealthConditionedVLA, HealthVLAConfig, weights_digest
 
 TASKS = (0, 1)
@@ -396,6 +397,33 @@ def test_another_episode_limit_plays_new_episodes(tiny_run, tmp_path):
     assert (stats[0].episodes, stats[0].skipped) == (8, 0)
     expert = read_records(out / RECORDS_FILE).query("model == 'expert-aware'")
     assert expert.groupby("agent_id").size().tolist() == [8, 8] and expert["steps"].iloc[8:].max() <= 30
+
+
+def test_a_change_to_the_code_that_plays_episodes_plays_them_afresh(tiny_run, tmp_path, monkeypatch):
+    out, checkpoint = tiny_copy(tiny_run, tmp_path)
+    agents = [tiny_run[1][0], CheckpointAgent(checkpoint, "tiny")]
+    assert [s.episodes for s in run(out, agents)] == [0, 0]
+    edited = {**episode_code_version("mujoco"), "code": "0" * 12}
+    monkeypatch.setattr("hvla.evaluation.protocol.episode_code_version", lambda backend: edited)
+    assert [(s.episodes, s.skipped) for s in run(out, agents)] == [(8, 0), (8, 0)]
+    new_ids = set(read_records(out / RECORDS_FILE).groupby("model")["agent_id"].last())
+    manifest = json.loads((out / "run.json").read_text())["agents"]
+    assert all(manifest[agent]["episode_code"] == edited for agent in new_ids)
+
+
+def test_the_code_digest_reads_code_not_its_docstrings_or_comments(tmp_path):
+    module = tmp_path / "pkg" / "module.py"
+    module.parent.mkdir()
+
+    def digest_of(source: str) -> str:
+        module.write_text(source)
+        return source_digest([module.parent], tmp_path)
+
+    plain = digest_of("def gain(x):\n    return 3.0 * x\n")
+    assert digest_of('"""A module."""\n\n# a comment\ndef gain(x):\n    """Scaled."""\n    return 3.0 * x  # why\n') == plain
+    assert digest_of("def gain(x):\n    return 2.0 * x\n") != plain
+    (module.parent / "table.npz").write_bytes(b"data")
+    assert digest_of("def gain(x):\n    return 3.0 * x\n") != plain  # other files count by their bytes
 
 
 def test_a_checkpoint_retrained_in_place_plays_new_episodes(tiny_run, tmp_path):

@@ -12,12 +12,14 @@ import time
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from tqdm import tqdm
 
 from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, EnvBackend
 from hvla.evaluation.agents import Agent
+from hvla.evaluation.code_version import episode_code_version
 from hvla.evaluation.executors import Executor, make_executor, run_jobs
 from hvla.evaluation.grid import Condition, EvalEpisode, grid_episodes
 from hvla.evaluation.paper import beside_the_paper, beside_the_paper_markdown
@@ -120,9 +122,19 @@ def unrecorded_episodes(
     return missing
 
 
+def run_settings(max_episode_steps: int, backend: EnvBackend) -> dict[str, Any]:
+    """What besides the agent decides an episode's outcome: the run's settings and the code that plays it
+    (:mod:`~hvla.evaluation.code_version`)."""
+    return {
+        "max_episode_steps": max_episode_steps,
+        "backend": asdict(backend),
+        "episode_code": episode_code_version(backend.name),
+    }
+
+
 def agent_ids(agents: Sequence[Agent], max_episode_steps: int, backend: EnvBackend) -> dict[str, str]:
-    """Each agent's id (name -> id) under these run settings (see :func:`~hvla.evaluation.records.agent_id`)."""
-    settings = {"max_episode_steps": max_episode_steps, "backend": asdict(backend)}
+    """Each agent's id (name -> id) under :func:`run_settings` (see :func:`~hvla.evaluation.records.agent_id`)."""
+    settings = run_settings(max_episode_steps, backend)
     return {agent.name: agent_id({**agent.identity(), **settings}) for agent in agents}
 
 
@@ -154,7 +166,7 @@ def evaluate(
     with exclusive_run(out):
         records = RecordsFile(out / RECORDS_FILE)
         missing = unrecorded_episodes(records, ids, episodes)
-        settings = {"max_episode_steps": max_episode_steps, "backend": asdict(backend)}
+        settings = run_settings(max_episode_steps, backend)
         record_agents(out, {ids[a.name]: {"model": a.name, "description": a.describe(), **a.identity(), **settings} for a in agents})
         stats = []
         for agent in agents:
