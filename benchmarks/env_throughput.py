@@ -7,7 +7,8 @@ cameras, one env, ``ParallelEnv`` workers, and the in-process batched env (``num
 simulations stepped in one call on one core). Single-process rows use one thread (one core).
 With the ``libero`` extra installed, the same TorchRL rollouts run on the LIBERO backend
 (same cameras and resolution, LIBERO's default and ``fast_render`` visuals) and the ratio
-ours / LIBERO is printed (``--no-libero`` skips them). Each of our rows is the median of
+ours / LIBERO is printed, with a LIBERO reset's cost with the model rebuilt and kept
+(``--no-libero`` skips them). Each of our rows is the median of
 ``--repeats`` runs with its range (this machine's speed drifts by +-25% within minutes).
 Also printed: the two-camera frame with MuJoCo's default box tessellation vs ours, and the
 simulation core with llvmpipe's default worker threads vs none (``LP_NUM_THREADS=0``, what
@@ -155,12 +156,24 @@ def torchrl_rollout(
     else:
         env = ParallelEnv(workers, [partial(make_env, cameras, size, seed) for seed in range(workers)])
     env.rollout(5, break_when_any_done=False)  # warm up (workers start, renderer contexts)
-    first = env.reset()  # outside the timing: a LIBERO (hard) reset takes seconds
+    first = env.reset()  # outside the timing: a LIBERO reset costs more than many steps
     start = time.perf_counter()
     env.rollout(steps, break_when_any_done=False, tensordict=first, auto_reset=False)
     rate = steps * workers / (time.perf_counter() - start)
     env.close()
     return rate
+
+
+def libero_reset_ms(hard_reset: bool, resets: int) -> float:
+    """Milliseconds per reset of LIBERO task 0 (state only; the settle steps included) after the scene is built."""
+    env = DegradedArmEnv(0, backend="libero", cameras=(), hard_reset=hard_reset, seed=0)
+    env.reset()
+    start = time.perf_counter()
+    for _ in range(resets):
+        env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return 1000 * elapsed / resets
 
 
 def compare_with_libero(steps: int) -> None:
@@ -175,6 +188,9 @@ def compare_with_libero(steps: int) -> None:
             libero = torchrl_rollout(steps, cameras, 128, backend=EnvBackend("libero", fast_render=fast))
             visuals = "-" if not cameras else ("fast_render" if fast else "default")
             print(f"| {label:12s} | {visuals:14s} | {ours:12.0f} | {libero:14.1f} | {ours / libero:13.1f} |")
+    rebuilt, kept = libero_reset_ms(hard_reset=True, resets=5), libero_reset_ms(hard_reset=False, resets=5)
+    print(f"LIBERO reset, task 0, 5 resets each: model rebuilt (LIBERO's default) {rebuilt:.0f} ms, "
+          f"kept (ours) {kept:.0f} ms ({rebuilt / kept:.1f}x)")
 
 
 def main() -> None:

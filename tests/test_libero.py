@@ -1,6 +1,6 @@
 """The LIBERO backend: our keys and health semantics on the real LIBERO-Spatial (needs the ``libero`` extra).
 
-Few and short: one LIBERO env per module (a hard reset costs seconds on 2 cores).
+Few and short: one LIBERO env per module (building a LIBERO scene costs seconds on 2 cores).
 """
 
 import numpy as np
@@ -51,19 +51,17 @@ def test_libero_speaks_our_schema(env):
     assert 0.9 < td["observation", "state"][2] < 1.4
     # Joint proprioception is robosuite's robot0_joint_pos / _vel.
     now = env.rollout(1, tensordict=_reset(env, np.ones(7)), auto_reset=False)[0]["next"]
-    robot, data = env.sim._env.env.robots[0], env.sim.data  # after the reset: a hard reset rebuilds both
+    robot, data = env.sim._env.env.robots[0], env.sim.data  # after the reset (a hard reset rebuilds both)
     np.testing.assert_allclose(now["observation", "joint_pos"].numpy(), data.qpos[robot._ref_joint_pos_indexes], rtol=1e-6)
     np.testing.assert_allclose(now["observation", "joint_vel"].numpy(), data.qvel[robot._ref_joint_vel_indexes], rtol=1e-6)
 
 
-def test_health_is_reapplied_after_every_hard_reset(env):
+def test_health_is_in_force_after_every_reset(env):
+    _reset(env, np.full(7, 0.3), init_state_id=2)
     health = np.array([1.0, 0.5, 1.0, 0.0, 1.0, 1.0, 1.0])
-    _reset(env, health, init_state_id=0)
-    first_model = env.sim.model
     _reset(env, health, init_state_id=1)
     model, data = env.sim.model, env.sim.data
-    assert model is not first_model  # LIBERO rebuilt the model...
-    np.testing.assert_allclose(model.actuator_gainprm[:7, 0], health)  # ...and health is in force again
+    np.testing.assert_allclose(model.actuator_gainprm[:7, 0], health)
     start = data.qpos[3]
     np.testing.assert_allclose(model.jnt_range[3], [start, start], atol=0.02)  # locked at the start angle
     lower, upper = model.jnt_range[1]
@@ -140,3 +138,27 @@ def test_the_objects_are_measured_alike_whichever_init_state_comes_first():
     finally:
         first.close()
         other.close()
+
+
+def test_a_kept_model_plays_what_a_rebuilt_one_does():
+    """A reset that keeps LIBERO's model (the default) plays a rebuilt model's episode bit for bit, whatever came
+    before: neither the gripper's last command nor the fixtures' placement (the cabinet of task 4) carries over."""
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (20, 7))  # the gripper closes and opens
+
+    def episode_after_another(hard_reset: bool) -> np.ndarray:
+        sim = LiberoSim(LiberoConfig(cameras=(), hard_reset=hard_reset))
+        try:
+            sim.reset(4, 1, health_from_weakness(3, 0.5))
+            for action in actions:
+                sim.step(action)
+            sim.reset(4, 0, np.ones(7))
+            trajectory = []
+            for action in actions[:10]:
+                sim.step(action)
+                trajectory.append(sim.data.qpos.copy())
+            return np.array(trajectory)
+        finally:
+            sim.close()
+
+    np.testing.assert_array_equal(episode_after_another(hard_reset=False), episode_after_another(hard_reset=True))

@@ -49,15 +49,17 @@ class LiberoConfig:
 
     ``fast_render`` turns off shadows, reflections, the skybox and multisampling (faster
     two-camera steps on a CPU: ``docs/results.md``) but changes what a policy pretrained on LIBERO's images sees, so
-    it is off by default. ``hard_reset=False`` keeps the model between episodes (faster resets;
-    LIBERO's own default rebuilds it).
+    it is off by default. ``hard_reset=True`` rebuilds the model at every reset, as LIBERO's own
+    default does; kept (the default), a reset costs far less (``docs/results.md``) and plays the same episode bit
+    for bit (tested): the fixtures are placed by the same seeded first build, and the one piece of
+    state robosuite keeps outside the simulation, the gripper's last command, is cleared.
     """
 
     image_size: int = 128
     cameras: tuple[str, ...] = CAMERAS
     suite: str = "libero_spatial"
     fast_render: bool = False
-    hard_reset: bool = True
+    hard_reset: bool = False
 
     def __post_init__(self) -> None:
         unknown = set(self.cameras) - set(LIBERO_CAMERAS)
@@ -189,6 +191,8 @@ class LiberoSim:
         if task_id != self.task_id:
             self._load_task(task_id)
         _keeping_numpy_rng(self._env.reset)  # a hard reset rebuilds the model: everything below is re-applied
+        gripper = self._env.env.robots[0].gripper
+        gripper.current_action = np.zeros(gripper.dof)  # its speed-limited command, which only a hard reset rebuilds
         self._place_fixtures()
         self._env.set_init_state(self._init_states[task_id][init_state_id])
         if self.config.fast_render:
@@ -205,12 +209,18 @@ class LiberoSim:
         model, and an init state sets ``qpos`` / ``qvel`` only, so without this an init state would be
         a slightly different scene in every episode (a bowl dropped into the drawer lands elsewhere).
         Seeding each reset is not enough: every hard reset adds one more draw before the placement
-        (LIBERO appends its drawer and stove samplers to a list it never clears).
+        (LIBERO appends its drawer and stove samplers to a list it never clears). This first reset
+        is a hard one under either ``hard_reset``, so a kept model is the scene a rebuilt one is.
         """
 
         def first_episode() -> None:
-            self._env.seed(FIXTURE_SEED)
-            self._env.reset()
+            robosuite_env = self._env.env
+            robosuite_env.hard_reset = True
+            try:
+                self._env.seed(FIXTURE_SEED)
+                self._env.reset()
+            finally:
+                robosuite_env.hard_reset = self.config.hard_reset
 
         _keeping_numpy_rng(first_episode)
         bodies = [fixture.root_body for fixture in self._env.env.fixtures_dict.values()]
