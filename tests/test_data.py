@@ -14,6 +14,7 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset, aggregate_stats
 from tensordict import TensorDict
+from torch.utils.data import ConcatDataset
 
 from hvla.data import (
     HEALTHY,
@@ -22,6 +23,7 @@ from hvla.data import (
     EpisodeWriter,
     RecordingConfig,
     Source,
+    keep_data_in_memory,
     load_quantile_stats,
     make_dataloader,
     open_training_dataset,
@@ -368,6 +370,47 @@ def test_dataloader_workers_read_what_the_parent_reads(recorded):
     batches = list(loader)
     torch.testing.assert_close(torch.cat([batch["action"] for batch in batches]), expected)
     assert batches[0]["observation.images.wrist"].shape == (5, 3, SIZE, SIZE)
+
+
+def _same_items(first, second) -> None:
+    assert len(first) == len(second)
+    for index in range(len(first)):
+        a, b = first[index], second[index]
+        assert a.keys() == b.keys()
+        for key, value in a.items():
+            if isinstance(value, torch.Tensor):
+                assert value.dtype == b[key].dtype and torch.equal(value, b[key]), (index, key)
+            else:
+                assert value == b[key], (index, key)
+
+
+def test_data_held_in_memory_reads_the_items_the_videos_give(tmp_path):
+    rollout = make_rollout(12, seed=3)
+    rollout[EXECUTED_ACTION_KEY] = rollout["action"].clone()
+    rollout[EXECUTED_ACTION_KEY][3:6] += 0.5  # a DAgger episode: its chunks stop at step 3
+    record(tmp_path / "dataset", [rollout, make_rollout(10, seed=4), make_rollout(9, seed=5)])
+
+    def opened() -> ConcatDataset:  # a whole dataset, and a subset of its episodes (other index mapping)
+        root = tmp_path / "dataset"
+        return ConcatDataset([open_training_dataset(root), open_training_dataset(root, episodes=[0, 2])])
+
+    held = opened()
+    assert keep_data_in_memory(held) >= 2 * (12 + 10 + 9 + 12 + 9) * 3 * SIZE * SIZE
+    assert all(part.in_memory is not None for part in held.datasets)
+    _same_items(opened(), held)
+    expected = next(iter(make_dataloader(opened(), batch_size=len(held), shuffle=False)))
+    batches = list(make_dataloader(held, batch_size=7, num_workers=2, shuffle=False))  # forked workers share it
+    for key in ("observation.images.agentview", "action", "action_is_pad"):
+        assert torch.equal(torch.cat([batch[key] for batch in batches]), expected[key])
+
+
+def test_data_that_would_not_fit_in_memory_is_refused_before_any_decoding(recorded, monkeypatch):
+    root, _ = recorded
+    dataset = open_training_dataset(root)
+    monkeypatch.setattr("hvla.data.reading.available_memory_bytes", lambda: 10_000)
+    with pytest.raises(ValueError, match=r"decoded frames would take .* of the 0.0 GiB of memory available"):
+        keep_data_in_memory(dataset)
+    assert dataset.in_memory is None
 
 
 def test_an_unfinished_dataset_is_an_error_naming_it_not_a_hub_download(tmp_path):

@@ -125,6 +125,7 @@ class TrainingDataset(LeRobotDataset):
         renames = self.feature_map.rename_map
         pad_renames = {f"{source}_is_pad": f"{target}_is_pad" for source, target in renames.items()}  # a chunk's mask follows it
         self._rename = RenameObservationsProcessorStep({**renames, **pad_renames})  # LeRobot's own renaming step
+        self.in_memory: DataInMemory | None = None  # see keep_data_in_memory
 
     def _download(self, *args: Any, **kwargs: Any) -> None:
         """Never the hub: LeRobot downloads when the local files do not load."""
@@ -173,6 +174,109 @@ class TrainingDataset(LeRobotDataset):
         if name == META_DEGRADED_JOINT:
             return torch.full((len(self), 1), HEALTHY)
         raise KeyError(f"dataset at {self.root} has no {source}")
+
+
+class DataInMemory:
+    """A ``TrainingDataset``'s camera frames (decoded once, uint8) and chunked columns, held in memory
+    and read in place of its videos and its Arrow table.
+
+    LeRobot decodes the frames an item needs from its videos at every read, seeking each time, and
+    gathers an action chunk row by row from the Arrow table: on a CPU those two are almost all of
+    what reading an item costs. Decoded here by LeRobot's own decoder at the same timestamps, so the
+    items are the ones LeRobot reads, bit for bit (tested), and forked DataLoader workers share the
+    tensors without copying. :meth:`query_videos` and :meth:`query_columns` have the signatures of
+    LeRobot's ``DatasetReader._query_videos`` and ``_query_hf_dataset``, whose places they take
+    (:func:`keep_data_in_memory`).
+    """
+
+    def __init__(self, dataset: "TrainingDataset") -> None:
+        meta, reader = dataset.meta, dataset._ensure_reader()
+        if reader.hf_dataset is None:
+            reader.load_and_activate()
+        self.video_keys = set(meta.video_keys)
+        self.tolerance_s, self.uint8 = reader._tolerance_s, reader._return_uint8
+        self.absolute_to_relative = reader._absolute_to_relative_idx
+        chunked = [key for key in (reader.delta_indices or {}) if key not in self.video_keys]
+        columns = dataset.hf_dataset.select_columns(["timestamp", "episode_index", *chunked]).with_format("torch")[:]
+        self.columns = {key: columns[key] for key in chunked}
+        timestamps, episode_of = columns["timestamp"].reshape(-1), columns["episode_index"].reshape(-1)
+        self.timestamps: dict[int, torch.Tensor] = {}
+        self.frames: dict[tuple[str, int], torch.Tensor] = {}
+        for episode in episode_of.unique().tolist():
+            times = timestamps[episode_of == episode].sort().values
+            self.timestamps[episode] = times
+            for key in meta.video_keys:
+                start = meta.episodes[episode][f"videos/{key}/from_timestamp"]
+                self.frames[key, episode] = video_utils.decode_video_frames(
+                    dataset.root / meta.get_video_file_path(episode, key),
+                    [start + t for t in times.tolist()],
+                    self.tolerance_s,
+                    reader._video_backend,
+                    return_uint8=True,
+                )
+        video_utils._default_decoder_cache.clear()  # forked workers must not inherit used decoders
+        held = [*self.frames.values(), *self.columns.values()]
+        self.nbytes = sum(tensor.numel() * tensor.element_size() for tensor in held)
+
+    @staticmethod
+    def bytes_needed(dataset: "TrainingDataset") -> int:
+        """About what ``dataset`` takes in memory (its frames; the columns are small), from its metadata alone."""
+        meta = dataset.meta
+        return len(dataset) * sum(int(torch.tensor(meta.features[key]["shape"]).prod()) for key in meta.video_keys)
+
+    def query_videos(self, query_timestamps: dict[str, list[float]], ep_idx: int) -> dict[str, torch.Tensor]:
+        """The frames of episode ``ep_idx`` at each camera's timestamps (seconds from the episode's start)."""
+        times = self.timestamps[ep_idx]
+        result = {}
+        for key, query in query_timestamps.items():
+            distance, index = (torch.tensor(query)[:, None] - times[None, :]).abs().min(1)
+            if (distance >= self.tolerance_s).any():
+                raise ValueError(f"episode {ep_idx} has no {key} frame within {self.tolerance_s} s of {query}")
+            frames = self.frames[key, ep_idx][index]
+            result[key] = (frames if self.uint8 else (frames / 255.0).type(torch.float32)).squeeze(0)
+        return result
+
+    def query_columns(self, query_indices: dict[str, list[int]]) -> dict[str, torch.Tensor]:
+        """The chunked columns' rows at dataset indices (absolute, as LeRobot's query gives them)."""
+        result = {}
+        for key, indices in query_indices.items():
+            if key in self.video_keys:
+                continue
+            if self.absolute_to_relative is not None:
+                indices = [self.absolute_to_relative[index] for index in indices]
+            result[key] = self.columns[key][indices]
+        return result
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system can give without swapping (Linux's MemAvailable; None where it is not known)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def keep_data_in_memory(dataset: Dataset, max_share_of_memory: float = 0.8) -> int:
+    """Hold every ``TrainingDataset`` behind ``dataset`` in memory (see :class:`DataInMemory`) and read
+    its items from there; returns the bytes held. Raises ValueError, before decoding anything, where
+    the data would take more than ``max_share_of_memory`` of the memory available."""
+    parts = [part for part in dataset_parts(dataset) if part.in_memory is None]
+    needed = sum(DataInMemory.bytes_needed(part) for part in parts)
+    available = available_memory_bytes()
+    if available is not None and needed > max_share_of_memory * available:
+        raise ValueError(
+            f"the training data's decoded frames would take {needed / 2**30:.1f} GiB, more than "
+            f"{max_share_of_memory:.0%} of the {available / 2**30:.1f} GiB of memory available: "
+            "read them from the videos (--train.data_in_memory false)"
+        )
+    for part in parts:
+        part.in_memory = DataInMemory(part)
+        reader = part._ensure_reader()
+        reader._query_videos, reader._query_hf_dataset = part.in_memory.query_videos, part.in_memory.query_columns
+    return sum(part.in_memory.nbytes for part in dataset_parts(dataset))
 
 
 def dataset_parts(dataset: Dataset) -> list["TrainingDataset"]:

@@ -32,8 +32,10 @@ from tqdm import tqdm
 
 from hvla.data import batch_to_tensordict, dataset_parts, hold_out_episodes, make_dataloader, read_episode_metadata
 from hvla.data.features import CAMERA_FEATURES, META_SUCCESS
+from hvla.data.reading import keep_data_in_memory
 from hvla.devices import autocast, check_device_flags, cpu_copy, resolve_device
 from hvla.distributed import (
+    World,
     barrier,
     check_launch,
     current_world,
@@ -87,6 +89,9 @@ class TrainConfig:
     seed: int = 0
     # DataLoader worker processes.
     num_workers: int = 2
+    # Hold the data in memory, its camera frames decoded once, instead of reading the videos at every item (the same
+    # items, several times faster on a CPU): true, false, or null: when it fits in memory.
+    data_in_memory: bool | None = None
     # Log the loss every this many steps.
     log_every: int = 20
     # Whole episodes of the data held out of training for a validation loss (0: none; drawn with seed).
@@ -192,6 +197,23 @@ class TrainResult:
         return f"final loss {self.final_loss:.4f}{validation}"
 
 
+def _hold_in_memory(dataset: Dataset, setting: bool | None, world: World) -> None:
+    """``keep_data_in_memory`` as ``--train.data_in_memory`` says (null: where it fits); each process of a
+    launch holds its own copy, so each may take its share of the memory."""
+    if setting is False:
+        return
+    try:
+        held = keep_data_in_memory(dataset, max_share_of_memory=0.8 / world.size)
+    except ValueError as error:
+        if setting:
+            raise
+        if world.is_main:
+            print(f"reading the training data from its videos: {error}")
+        return
+    if world.is_main and held:
+        print(f"training data held in memory: {held / 2**30:.2f} GiB")
+
+
 def train(
     policy: HealthConditionedVLA,
     dataset,
@@ -219,6 +241,7 @@ def train(
     if world.is_main:
         warn_without_successes(dataset)
     output_dir.mkdir(parents=True, exist_ok=True)
+    _hold_in_memory(dataset, config.data_in_memory, world)
     dataset, validation = hold_out_episodes(dataset, config.validation_episodes, config.seed)
     torch.manual_seed(config.seed + world.rank)
     policy.to(device)
@@ -405,7 +428,7 @@ def _resume(
     """
 
     def check(state: dict) -> None:
-        free = ["steps", "num_workers", "device", "precision", "validate_every", "validation_frames"]
+        free = ["steps", "num_workers", "data_in_memory", "device", "precision", "validate_every", "validation_frames"]
         saved_config = TrainConfig(**state["config"])
         if all(saved_config.learning_rate_factor(s) == config.learning_rate_factor(s) for s in range(state["step"])):
             # The schedule only differs after the checkpoint, e.g. a decay added to extend a run.
