@@ -411,6 +411,15 @@ def test_a_change_to_the_code_that_plays_episodes_plays_them_afresh(tiny_run, tm
     assert all(manifest[agent]["episode_code"] == edited for agent in new_ids)
 
 
+def test_an_ensembling_checkpoint_is_its_own_agent_and_plays(tiny_run, tmp_path):
+    out, checkpoint = tiny_copy(tiny_run, tmp_path)
+    ensembled = CheckpointAgent(checkpoint, "tiny", execute_steps=2, ensemble_decay=0.1)
+    assert ensembled.render_every == 2 and ensembled.identity()["ensemble_decay"] == 0.1
+    assert [(s.episodes, s.skipped) for s in run(out, [ensembled])] == [(8, 0)]  # not the open-loop agent's records
+    with pytest.raises(ValueError, match="tiny: ensemble_decay averages overlapping chunks: set execute_steps"):
+        CheckpointAgent(checkpoint, "x", ensemble_decay=0.1)
+
+
 def test_the_code_digest_reads_code_not_its_docstrings_or_comments(tmp_path):
     module = tmp_path / "pkg" / "module.py"
     module.parent.mkdir()

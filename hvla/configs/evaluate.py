@@ -37,6 +37,9 @@ class EvaluateConfig:
     checkpoint: list[str] = field(default_factory=list)
     # Checkpoints run this many actions of each chunk before re-planning (null: the whole chunk, as the paper).
     execute_steps: int | None = None
+    # Average the actions of the chunks that overlap each step, weighted exp(-m i) from the oldest (ACT's temporal
+    # ensembling; with --execute_steps; null: run each chunk's own actions).
+    ensemble_decay: float | None = None
     # Where the checkpoints run: auto (cuda, else mps, else cpu), cpu, cuda, cuda:<index> or mps (the simulation stays on the CPU).
     device: str = "auto"
     # fp32, or bf16 autocast of the checkpoints' forward pass.
@@ -129,7 +132,7 @@ class EvaluateConfig:
         checkpoints = [
             agent
             for c in self.checkpoint
-            for agent in with_health_sources(parse_checkpoint(c, self.execute_steps, self.device, self.precision), self.health)
+            for agent in with_health_sources(parse_checkpoint(c, self.execute_steps, self.device, self.precision, self.ensemble_decay), self.health)
         ]
         return checkpoints + [ExpertAgent(kind == "aware") for kind in self.expert]
 

@@ -31,6 +31,7 @@ from hvla.modules import (
     HealthVLAConfig,
     weights_digest,
 )
+from hvla.modules.chunking import check_execution
 from hvla.modules.policy import CONFIG_FILE
 from hvla.modules.residual import BASE_ACTION_KEY, CHUNK_STEP_KEY, RESIDUAL_WEIGHTS_FILE, load_residual, make_residual_policy
 
@@ -91,7 +92,9 @@ class ExpertAgent:
 class CheckpointAgent:
     """A ``HealthConditionedVLA.save_pretrained`` directory; its config is read (and checked) at once.
 
-    ``execute_steps`` actions of each chunk run before the next query (default: the whole chunk).
+    ``execute_steps`` actions of each chunk run before the next query (default: the whole chunk);
+    with ``ensemble_decay`` the overlapping chunks' actions are averaged instead (temporal
+    ensembling, :class:`~hvla.modules.ChunkedPolicy`).
     ``weights`` is the digest of the weights found then; a worker loads exactly those, and fails
     if the directory was re-saved meanwhile. The policy runs on ``device`` (resolved here, e.g.
     ``auto``) at ``precision`` through :class:`~hvla.devices.OnDevice`; the env stays on the CPU.
@@ -106,6 +109,7 @@ class CheckpointAgent:
     device: str = "cpu"
     precision: str = "fp32"
     health_estimator: Path | None = None
+    ensemble_decay: float | None = None
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
     render_every: int = field(init=False, compare=False)
@@ -126,6 +130,10 @@ class CheckpointAgent:
             raise ValueError(
                 f"checkpoint {self.checkpoint}: execute_steps must lie in 1..{config.head.chunk_size}, got {self.execute_steps}"
             )
+        try:
+            check_execution(self.execute_steps, self.ensemble_decay)
+        except ValueError as err:
+            raise ValueError(f"checkpoint {self.checkpoint}: {err}") from err
         object.__setattr__(self, "render_every", self.execute_steps or config.head.chunk_size)
         device = resolve_device(self.device, "device")
         check_precision(self.precision, device, "precision")
@@ -144,6 +152,8 @@ class CheckpointAgent:
 
     def describe(self) -> str:
         replanning = f", re-planning every {self.execute_steps} steps" if self.execute_steps else ""
+        if self.ensemble_decay is not None:
+            replanning += f", overlapping chunks averaged (decay {self.ensemble_decay:g})"
         estimating = f", health estimated by {self.health_estimator} (weights {self.estimator_weights})" if self.health_estimator else ""
         return f"checkpoint {self.checkpoint} (weights {self.weights}) on {self.device} at {self.precision}{replanning}{estimating}"
 
@@ -159,6 +169,8 @@ class CheckpointAgent:
         device_type = torch.device(self.device).type
         if (device_type, self.precision) != ("cpu", "fp32"):
             identity.update(device=device_type, precision=self.precision)
+        if self.ensemble_decay is not None:
+            identity["ensemble_decay"] = self.ensemble_decay
         if self.health_estimator is not None:
             identity["health_estimator"] = {"weights": self.estimator_weights, "config": self.estimator_config.to_dict()}
         return identity
@@ -171,11 +183,11 @@ class CheckpointAgent:
         ``keys`` go to :class:`~hvla.modules.ChunkedPolicy` (e.g. ``action_key``)."""
         if self.health_estimator is None:
             policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights)
-            return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, **keys)
+            return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, ensemble_decay=self.ensemble_decay, **keys)
         policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights, health_key=HEALTH_ESTIMATE_KEY)
         estimator = HealthEstimator.from_pretrained(self.health_estimator, weights_digest=self.estimator_weights)
         return TensorDictSequential(
-            estimator, ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, **keys)
+            estimator, ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, ensemble_decay=self.ensemble_decay, **keys)
         )
 
 
@@ -240,11 +252,16 @@ def _read_config[Config](directory: Path, config_class: type[Config], what: str)
 
 
 def parse_checkpoint(
-    argument: str, execute_steps: int | None = None, device: str = "cpu", precision: str = "fp32"
+    argument: str,
+    execute_steps: int | None = None,
+    device: str = "cpu",
+    precision: str = "fp32",
+    ensemble_decay: float | None = None,
 ) -> CheckpointAgent:
     """``NAME=PATH`` or ``PATH`` (named after its directory), as given to ``--checkpoint``."""
     name, sep, path = argument.partition("=")
-    return CheckpointAgent(Path(path) if sep else Path(argument), name if sep else "", execute_steps, device, precision)
+    path = Path(path) if sep else Path(argument)
+    return CheckpointAgent(path, name if sep else "", execute_steps, device, precision, ensemble_decay=ensemble_decay)
 
 
 #: The ``--health`` source that gives a policy the true health.
