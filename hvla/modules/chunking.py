@@ -64,7 +64,7 @@ class ChunkedPolicy(TensorDictModuleBase):
         self.out_keys = [action_key] if step_key is None else [action_key, step_key]
         self._chunk: torch.Tensor | None = None
         self._next: torch.Tensor | None = None
-        # Temporal ensembling: the recent chunks [*batch, slots, C, A] and each one's age in steps (-1: none).
+        # Temporal ensembling: the recent chunks [rows, slots, C, A] (rows: the batch flattened), their ages in steps (-1: none).
         self._recent: torch.Tensor | None = None
         self._ages: torch.Tensor | None = None
 
