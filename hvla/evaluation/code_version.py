@@ -70,5 +70,13 @@ def episode_code_version(backend: str) -> dict[str, str]:
     """The digest of :data:`EPISODE_CODE` as the files are now, with MuJoCo's version and those of the
     backend's :data:`SIMULATOR_DISTRIBUTIONS` (JSON values, part of every agent id)."""
     version = {"code": _episode_code_digest(), "mujoco": mujoco.__version__}
-    version.update({name: importlib.metadata.version(name) for name in SIMULATOR_DISTRIBUTIONS[backend]})
+    version.update({name: _installed_version(name) for name in SIMULATOR_DISTRIBUTIONS[backend]})
     return version
+
+
+def _installed_version(distribution: str) -> str:
+    """The installed release, or "not installed" (e.g. LIBERO installed from a checkout under another name)."""
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
