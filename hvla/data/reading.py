@@ -263,7 +263,8 @@ def keep_data_in_memory(dataset: Dataset, max_share_of_memory: float = 0.8) -> i
     """Hold every ``TrainingDataset`` behind ``dataset`` in memory (see :class:`DataInMemory`) and read
     its items from there; returns the bytes held. Raises ValueError, before decoding anything, where
     the data would take more than ``max_share_of_memory`` of the memory available."""
-    parts = [part for part in dataset_parts(dataset) if part.in_memory is None]
+    held = [part for part in dataset_parts(dataset) if isinstance(part, TrainingDataset)]  # others read as they do
+    parts = [part for part in held if part.in_memory is None]
     needed = sum(DataInMemory.bytes_needed(part) for part in parts)
     available = available_memory_bytes()
     if available is not None and needed > max_share_of_memory * available:
@@ -276,7 +277,7 @@ def keep_data_in_memory(dataset: Dataset, max_share_of_memory: float = 0.8) -> i
         part.in_memory = DataInMemory(part)
         reader = part._ensure_reader()
         reader._query_videos, reader._query_hf_dataset = part.in_memory.query_videos, part.in_memory.query_columns
-    return sum(part.in_memory.nbytes for part in dataset_parts(dataset))
+    return sum(part.in_memory.nbytes for part in held)
 
 
 def dataset_parts(dataset: Dataset) -> list["TrainingDataset"]:
