@@ -146,8 +146,8 @@ def test_a_kept_model_plays_what_a_rebuilt_one_does():
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (20, 7))  # the gripper closes and opens
 
-    def episode_after_another(hard_reset: bool) -> np.ndarray:
-        sim = LiberoSim(LiberoConfig(cameras=(), hard_reset=hard_reset))
+    def episode_after_another(hard_reset: bool) -> tuple[np.ndarray, np.ndarray]:
+        sim = LiberoSim(LiberoConfig(image_size=SIZE, cameras=("agentview",), hard_reset=hard_reset))
         try:
             sim.reset(4, 1, health_from_weakness(3, 0.5))
             for action in actions:
@@ -157,8 +157,10 @@ def test_a_kept_model_plays_what_a_rebuilt_one_does():
             for action in actions[:10]:
                 sim.step(action)
                 trajectory.append(sim.data.qpos.copy())
-            return np.array(trajectory)
+            return np.array(trajectory), sim.images()["agentview"]
         finally:
             sim.close()
 
-    np.testing.assert_array_equal(episode_after_another(hard_reset=False), episode_after_another(hard_reset=True))
+    kept, rebuilt = episode_after_another(hard_reset=False), episode_after_another(hard_reset=True)
+    np.testing.assert_array_equal(kept[0], rebuilt[0])
+    np.testing.assert_array_equal(kept[1], rebuilt[1])  # and the camera sees the same scene
