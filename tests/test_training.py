@@ -346,3 +346,12 @@ def test_base_checkpoint_of_another_config_is_rejected(dataset_root, tmp_path):
     (tmp_path / "base" / "config.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="shape mismatch.*action_queries"):
         HealthConditionedVLA.from_base(tmp_path / "base")
+
+
+def test_data_that_would_not_fit_is_read_from_its_videos_unless_memory_is_required(dataset_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("hvla.data.reading.available_memory_bytes", lambda: 10_000)
+    with pytest.raises(ValueError, match=r"--train\.data_in_memory true: the training data's decoded frames would take"):
+        train(_base(dataset_root), open_training_dataset(dataset_root), TrainConfig(steps=2, data_in_memory=True, **CONFIG), tmp_path / "a")
+    dataset = open_training_dataset(dataset_root)
+    train(_base(dataset_root), dataset, TrainConfig(steps=2, **CONFIG), tmp_path / "b")
+    assert dataset.in_memory is None and "reading the training data from its videos" in capsys.readouterr().out

@@ -270,8 +270,7 @@ def keep_data_in_memory(dataset: Dataset, max_share_of_memory: float = 0.8) -> i
     if available is not None and needed > max_share_of_memory * available:
         raise ValueError(
             f"the training data's decoded frames would take {needed / 2**30:.1f} GiB, more than "
-            f"{max_share_of_memory:.0%} of the {available / 2**30:.1f} GiB of memory available: "
-            "read them from the videos (--train.data_in_memory false)"
+            f"{max_share_of_memory:.0%} of the {available / 2**30:.1f} GiB of memory available"
         )
     for part in parts:
         part.in_memory = DataInMemory(part)

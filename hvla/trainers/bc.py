@@ -206,7 +206,7 @@ def _hold_in_memory(dataset: Dataset, setting: bool | None, world: World) -> Non
         held = keep_data_in_memory(dataset, max_share_of_memory=0.8 / world.size)
     except ValueError as error:
         if setting:
-            raise
+            raise ValueError(f"--train.data_in_memory true: {error} (null reads the videos where it does not fit)") from error
         if world.is_main:
             print(f"reading the training data from its videos: {error}")
         return
