@@ -1,6 +1,7 @@
 """Reading datasets: training view with action chunks (of hvla's datasets and, through a ``FeatureMap``,
 of LeRobot datasets hvla did not record), DataLoader, per-episode metadata table."""
 
+import math
 import warnings
 from collections.abc import Callable
 from functools import partial
@@ -222,7 +223,7 @@ class DataInMemory:
     def bytes_needed(dataset: "TrainingDataset") -> int:
         """About what ``dataset`` takes in memory (its frames; the columns are small), from its metadata alone."""
         meta = dataset.meta
-        return len(dataset) * sum(int(torch.tensor(meta.features[key]["shape"]).prod()) for key in meta.video_keys)
+        return len(dataset) * sum(math.prod(meta.features[key]["shape"]) for key in meta.video_keys)
 
     def query_videos(self, query_timestamps: dict[str, list[float]], ep_idx: int) -> dict[str, torch.Tensor]:
         """The frames of episode ``ep_idx`` at each camera's timestamps (seconds from the episode's start)."""

@@ -30,9 +30,15 @@ from torch.utils.data import Dataset, Sampler, Subset
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from hvla.data import batch_to_tensordict, dataset_parts, hold_out_episodes, make_dataloader, read_episode_metadata
+from hvla.data import (
+    batch_to_tensordict,
+    dataset_parts,
+    hold_out_episodes,
+    keep_data_in_memory,
+    make_dataloader,
+    read_episode_metadata,
+)
 from hvla.data.features import CAMERA_FEATURES, META_SUCCESS
-from hvla.data.reading import keep_data_in_memory
 from hvla.devices import autocast, check_device_flags, cpu_copy, resolve_device
 from hvla.distributed import (
     World,
