@@ -18,7 +18,7 @@ from hvla.evaluation import CheckpointAgent, Condition, grid_episodes
 from hvla.evaluation.runner import EpisodeRunner
 from hvla.health import health_from_weakness
 from hvla.keys import HEALTH_ESTIMATE_KEY, HEALTH_KEY, PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
-from hvla.modules import HealthConditionedVLA, HealthEstimator, HealthEstimatorConfig
+from hvla.modules import HealthConditionedVLA, HealthEstimator, HealthEstimatorConfig, HealthLatch
 from hvla.trainers.estimator import FitConfig, estimate, fit, onset_lags, record_frames
 
 WINDOW = 6
@@ -160,16 +160,64 @@ def test_evaluate_adds_an_estimating_agent_keyed_by_the_estimator_weights(tmp_pa
         dataclasses.replace(agents[0], health_estimator=tmp_path / "estimator")
 
 
+def play_onset_episode(agent: CheckpointAgent) -> TensorDict:
+    """Six steps of task 0 with J1 failing to w=0.5 at step 3, played by ``agent``."""
+    episode = grid_episodes([Condition.single(WEAK_JOINT, 0.5, onset_step=3)], [0], 1, run_seed=0, first_init_state=30)[0]
+    runner = EpisodeRunner(agent, max_episode_steps=6)
+    try:
+        return runner.rollout(episode)
+    finally:
+        runner.close()
+
+
+def latched(latch: HealthLatch, estimates: list[list[float]], starts: set[int] = frozenset({0})) -> torch.Tensor:
+    """The latch's output for one row's estimates of J1 step by step (the other joints healthy), episodes starting at ``starts``."""
+    outputs = []
+    for step, value in enumerate(estimates):
+        estimate = torch.ones(len(value), 7)
+        estimate[:, WEAK_JOINT] = torch.tensor(value)
+        inputs = TensorDict({HEALTH_ESTIMATE_KEY: estimate, "is_init": torch.full((len(value), 1), step in starts)}, [len(value)])
+        outputs.append(latch(inputs)[HEALTH_ESTIMATE_KEY][:, WEAK_JOINT].clone())
+    return torch.stack(outputs)
+
+
+def test_the_latch_holds_a_lasting_weakness_ignores_a_brief_one_and_forgets_at_a_new_episode():
+    # Row 0: a two-step false alarm, then a weakness that lasts three steps and fades from the estimate.
+    # Row 1: healthy throughout.
+    raw = [[1.0, 1.0], [0.2, 1.0], [0.2, 1.0], [1.0, 1.0], [0.5, 1.0], [0.4, 1.0], [0.5, 1.0], [1.0, 1.0], [1.0, 1.0]]
+    held = latched(HealthLatch(confirm_steps=3), raw)
+    assert held[:, 1].eq(1.0).all()
+    assert held[:6, 0].tolist() == [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # the false alarm lasted 2 steps; the weakness not yet 3
+    assert held[6:, 0].tolist() == pytest.approx([0.5, 0.5, 0.5])  # seen 3 steps in a row at <= 0.5: held after it fades
+    again = latched(HealthLatch(confirm_steps=1), [[0.3], [1.0], [1.0], [1.0]], starts={0, 2})
+    assert again[:, 0].tolist() == pytest.approx([0.3, 0.3, 1.0, 1.0])  # a new episode starts healthy
+
+
+def test_the_latch_refuses_bad_settings_and_needs_episode_starts():
+    with pytest.raises(ValueError, match="confirm_steps must be >= 1"):
+        HealthLatch(confirm_steps=0)
+    with pytest.raises(KeyError, match="InitTracker"):
+        HealthLatch(confirm_steps=2)(TensorDict({HEALTH_ESTIMATE_KEY: torch.ones(7)}, []))
+
+
+def test_a_latched_estimating_agent_is_its_own_agent_and_plays(tmp_path):
+    tiny_policy().save_pretrained(tmp_path / "policy")
+    small_estimator().save_pretrained(tmp_path / "estimator")
+    raw = CheckpointAgent(tmp_path / "policy", "tiny-estimated", health_estimator=tmp_path / "estimator")
+    held = dataclasses.replace(raw, name="tiny-held", health_latch=4)
+    assert held.identity()["health_latch"] == 4 and "health_latch" not in raw.identity()
+    assert isinstance(held.build(None)[1], HealthLatch)
+    with pytest.raises(ValueError, match="give it a health estimator"):
+        CheckpointAgent(tmp_path / "policy", health_latch=4)
+    rollout = play_onset_episode(held)
+    assert rollout[HEALTH_ESTIMATE_KEY].diff(dim=0).le(0).all()  # the held estimate never rises within the episode
+
+
 def test_the_estimating_agent_plays_an_onset_episode_with_an_estimate_every_step(tmp_path):
     tiny_policy().save_pretrained(tmp_path / "policy")
     small_estimator().save_pretrained(tmp_path / "estimator")
     agent = CheckpointAgent(tmp_path / "policy", "tiny-estimated", health_estimator=tmp_path / "estimator")
-    episode = grid_episodes([Condition.single(WEAK_JOINT, 0.5, onset_step=3)], [0], 1, run_seed=0, first_init_state=30)[0]
-    runner = EpisodeRunner(agent, max_episode_steps=6)
-    try:
-        rollout = runner.rollout(episode)
-    finally:
-        runner.close()
+    rollout = play_onset_episode(agent)
     assert rollout[HEALTH_ESTIMATE_KEY].shape == (6, 7)  # the estimate each step acted on
     assert rollout["next", *HEALTH_KEY][-1, WEAK_JOINT] == 0.5  # the onset struck; the policy saw only the estimate
 
@@ -200,6 +248,8 @@ def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_es
             "NAME=ESTIMATOR_DIR",
         ),
         (EvaluateConfig, ["--checkpoint", "[checkpoints/base]", "--health", "[]"], "--health names no health source"),
+        (EvaluateConfig, ["--checkpoint", "[checkpoints/health_broad_head]", "--health_latch", "5"], "give --health NAME=ESTIMATOR_DIR"),
+        (EvaluateConfig, ["--checkpoint", "[checkpoints/health_broad_head]", "--health_latch", "0"], "--health_latch must be >= 1"),
     ],
 )
 def test_bad_flags_stop_at_parse_time(config_class, args, message):

@@ -47,6 +47,9 @@ class EvaluateConfig:
     # What health-conditioned checkpoints read: truth (the true health) and/or NAME=ESTIMATOR_DIR (a HealthEstimator's
     # estimate; evaluated as <checkpoint>-NAME), e.g. "[truth, estimated=outputs/estimator/model]".
     health: list[str] = field(default_factory=lambda: [TRUE_HEALTH])
+    # Estimating checkpoints hold each weakness their estimate shows for this many steps in a row for the rest of the
+    # episode (hvla.modules.HealthLatch: a joint at rest shows nothing, and a motor does not recover; null: each step's estimate).
+    health_latch: int | None = None
     # The scripted expert: aware (of health) and/or blind.
     expert: list[str] = field(default_factory=list)
     # The model the tables compare to (default: the first given).
@@ -98,6 +101,9 @@ class EvaluateConfig:
         check_device_flags(self.device, self.precision)
         require(not set(self.expert) - {"aware", "blind"}, f"--expert takes aware and/or blind, got {self.expert}")
         require(bool(self.health), f"--health names no health source: give {TRUE_HEALTH} and/or NAME=ESTIMATOR_DIR")
+        if self.health_latch is not None:
+            require(self.health_latch >= 1, f"--health_latch must be >= 1 steps, got {self.health_latch}")
+            require(self.health != [TRUE_HEALTH], "--health_latch holds an estimate: give --health NAME=ESTIMATOR_DIR too")
         require(not set(self.suites) - set(SUITES), f"--suites must be among {list(SUITES)}, got {self.suites}")
         require(self.executor in EXECUTORS, f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
         bad_tasks = [t for t in self.tasks if t not in range(NUM_TASKS)]
@@ -132,7 +138,7 @@ class EvaluateConfig:
         checkpoints = [
             agent
             for c in self.checkpoint
-            for agent in with_health_sources(parse_checkpoint(c, self.execute_steps, self.device, self.precision, self.ensemble_decay), self.health)
+            for agent in with_health_sources(parse_checkpoint(c, self.execute_steps, self.device, self.precision, self.ensemble_decay), self.health, self.health_latch)
         ]
         return checkpoints + [ExpertAgent(kind == "aware") for kind in self.expert]
 

@@ -28,6 +28,7 @@ from hvla.modules import (
     HealthConditionedVLA,
     HealthEstimator,
     HealthEstimatorConfig,
+    HealthLatch,
     HealthVLAConfig,
     weights_digest,
 )
@@ -101,6 +102,8 @@ class CheckpointAgent:
     With ``health_estimator`` (a ``HealthEstimator.save_pretrained`` directory) a health-conditioned
     checkpoint acts on the estimator's ``("observation", "health_estimate")`` instead of the true
     health; the estimator (on the CPU, every step) and its weights are part of the agent's identity.
+    ``health_latch`` (confirm steps) holds each weakness the estimate shows for that many steps for
+    the rest of the episode (:class:`~hvla.modules.HealthLatch`).
     """
 
     checkpoint: Path
@@ -110,6 +113,7 @@ class CheckpointAgent:
     precision: str = "fp32"
     health_estimator: Path | None = None
     ensemble_decay: float | None = None
+    health_latch: int | None = None
     image_size: int = field(init=False, compare=False)
     cameras: tuple[str, ...] = field(init=False, compare=False, default=CAMERAS)
     render_every: int = field(init=False, compare=False)
@@ -140,6 +144,11 @@ class CheckpointAgent:
         object.__setattr__(self, "device", str(device))
         if self.health_estimator is not None:
             self._read_estimator()
+        if self.health_latch is not None:
+            if self.health_estimator is None:
+                raise ValueError(f"checkpoint {self.checkpoint}: health_latch holds an estimate; give it a health estimator")
+            if self.health_latch < 1:
+                raise ValueError(f"checkpoint {self.checkpoint}: health_latch must be >= 1 steps, got {self.health_latch}")
 
     def _read_estimator(self) -> None:
         if not self.config.use_health:
@@ -155,6 +164,8 @@ class CheckpointAgent:
         if self.ensemble_decay is not None:
             replanning += f", overlapping chunks averaged (decay {self.ensemble_decay:g})"
         estimating = f", health estimated by {self.health_estimator} (weights {self.estimator_weights})" if self.health_estimator else ""
+        if self.health_latch is not None:
+            estimating += f", each weakness held once seen for {self.health_latch} steps"
         return f"checkpoint {self.checkpoint} (weights {self.weights}) on {self.device} at {self.precision}{replanning}{estimating}"
 
     def identity(self) -> dict[str, Any]:
@@ -173,6 +184,8 @@ class CheckpointAgent:
             identity["ensemble_decay"] = self.ensemble_decay
         if self.health_estimator is not None:
             identity["health_estimator"] = {"weights": self.estimator_weights, "config": self.estimator_config.to_dict()}
+        if self.health_latch is not None:
+            identity["health_latch"] = self.health_latch
         return identity
 
     def env_transforms(self) -> list[Transform]:
@@ -186,8 +199,9 @@ class CheckpointAgent:
             return ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, ensemble_decay=self.ensemble_decay, **keys)
         policy = HealthConditionedVLA.from_pretrained(self.checkpoint, weights_digest=self.weights, health_key=HEALTH_ESTIMATE_KEY)
         estimator = HealthEstimator.from_pretrained(self.health_estimator, weights_digest=self.estimator_weights)
+        latch = [] if self.health_latch is None else [HealthLatch(self.health_latch)]
         return TensorDictSequential(
-            estimator, ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, ensemble_decay=self.ensemble_decay, **keys)
+            estimator, *latch, ChunkedPolicy(OnDevice(policy, self.device, self.precision), execute_steps=self.execute_steps, ensemble_decay=self.ensemble_decay, **keys)
         )
 
 
@@ -268,9 +282,10 @@ def parse_checkpoint(
 TRUE_HEALTH = "truth"
 
 
-def with_health_sources(agent: CheckpointAgent, sources: list[str]) -> list[CheckpointAgent]:
+def with_health_sources(agent: CheckpointAgent, sources: list[str], health_latch: int | None = None) -> list[CheckpointAgent]:
     """A health-conditioned checkpoint once per ``--health`` source: ``truth`` (as it is, its own name) or
-    ``NAME=ESTIMATOR`` (acting on that estimator's estimate, named ``<agent>-<NAME>``); a health-blind one as it is."""
+    ``NAME=ESTIMATOR`` (acting on that estimator's estimate, held by a ``health_latch`` of that many
+    confirm steps if given; named ``<agent>-<NAME>``); a health-blind one as it is."""
     if not agent.config.use_health:
         return [agent]
     agents = []
@@ -281,5 +296,5 @@ def with_health_sources(agent: CheckpointAgent, sources: list[str]) -> list[Chec
         name, sep, path = source.partition("=")
         if not (sep and name and path):
             raise ValueError(f"--health {source!r}: expected {TRUE_HEALTH} or NAME=ESTIMATOR_DIR")
-        agents.append(dataclasses.replace(agent, name=f"{agent.name}-{name}", health_estimator=Path(path)))
+        agents.append(dataclasses.replace(agent, name=f"{agent.name}-{name}", health_estimator=Path(path), health_latch=health_latch))
     return agents

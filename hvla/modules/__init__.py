@@ -11,7 +11,7 @@ from hvla.modules.configs import (
     HealthVLAConfig,
     Qwen2BackboneConfig,
 )
-from hvla.modules.health_estimator import HealthEstimator
+from hvla.modules.health_estimator import HealthEstimator, HealthLatch
 from hvla.modules.normalization import ACTION_STATS_KEY, STATE_STATS_KEY, BoundsQ99Normalizer, GripperConvention
 from hvla.modules.policy import (
     ACTION_QUERY_FEATURES_KEY,
@@ -45,6 +45,7 @@ __all__ = [
     "HealthConditionedVLA",
     "HealthEstimator",
     "HealthEstimatorConfig",
+    "HealthLatch",
     "HealthProjector",
     "HealthResidual",
     "HealthVLAConfig",

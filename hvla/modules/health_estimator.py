@@ -16,7 +16,8 @@ env (joint angles and velocities, end-effector state, the executed actions) and 
 import os
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs import Compose
@@ -123,3 +124,45 @@ class HealthEstimator(TensorDictModule):
         estimator = cls(config)
         estimator.load_state_dict(tensors)
         return estimator.eval()
+
+
+class HealthLatch(TensorDictModuleBase):
+    """Holds a weakness once it is seen: the estimate, per joint, never rises again within an episode.
+
+    A joint at rest shows nothing of its weakness, so the estimator's output climbs back to
+    healthy when the arm stops moving the weak joint; a motor does not recover mid-task. Each
+    step the latch takes, per joint, the highest estimate of the last ``confirm_steps`` steps
+    (a weakness counts once it has lasted that long, so a brief false alarm does not), and keeps
+    the lowest of those seen since the episode started (``init_key``, TorchRL's ``InitTracker``).
+    Before ``confirm_steps`` estimates, the missing ones read healthy. It writes the held
+    estimate over ``estimate_key``; put it after the estimator. Like ``ChunkedPolicy`` it keeps
+    its state in the module: use one per env (or batched env) stream.
+    """
+
+    def __init__(
+        self, confirm_steps: int, estimate_key: NestedKey = HEALTH_ESTIMATE_KEY, init_key: NestedKey = "is_init"
+    ) -> None:
+        super().__init__()
+        if confirm_steps < 1:
+            raise ValueError(f"HealthLatch: confirm_steps must be >= 1, got {confirm_steps}")
+        self.confirm_steps = confirm_steps
+        self.estimate_key, self.init_key = estimate_key, init_key
+        self.in_keys, self.out_keys = [estimate_key, init_key], [estimate_key]
+        self._recent: torch.Tensor | None = None  # [*batch, confirm_steps, 7], the newest last
+        self._held: torch.Tensor | None = None  # [*batch, 7]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        estimate = tensordict.get(self.estimate_key)
+        is_init = tensordict.get(self.init_key, None)
+        if is_init is None:
+            raise KeyError(f"HealthLatch needs {self.init_key!r} to know where episodes start: add torchrl.envs.InitTracker() to the env")
+        batch = estimate.shape[:-1]
+        if self._held is None or self._held.shape != estimate.shape:
+            self._recent = estimate.new_ones(*batch, self.confirm_steps, estimate.shape[-1])
+            self._held = estimate.new_ones(estimate.shape)
+        new_episode = is_init.reshape(batch)
+        self._recent[new_episode] = 1.0
+        self._held[new_episode] = 1.0
+        self._recent = torch.cat([self._recent[..., 1:, :], estimate.unsqueeze(-2)], dim=-2)
+        self._held = torch.minimum(self._held, self._recent.amax(dim=-2))
+        return tensordict.set(self.estimate_key, self._held.clone())
