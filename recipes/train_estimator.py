@@ -12,7 +12,8 @@ the arm moves in many directions. Each frame's label is the health in force at t
 Writes the estimator to <output>/model (``HealthEstimator.from_pretrained``; ``recipes/evaluate.py
 --health "[truth, estimated=<output>/model]"`` acts on it) and, from held-out episodes on the
 evaluation init states, <output>/report: the steady-state error per joint and weakness, the lag
-after onsets, the error by joint motion, the loss curve and an onset plot; with --policy, also
+after onsets, the error by joint motion, the loss curve and an onset plot (with --latch N, the same
+for the estimate a HealthLatch of N confirm steps holds, in <output>/report/held); with --policy, also
 that policy acting on the new estimate through --onset_examples held-out onsets (policy_onset_plot.png).
 """
 
@@ -26,16 +27,7 @@ from hvla.agents import ProprioEpisodes
 from hvla.configs import parse_config
 from hvla.configs.train_estimator import TrainEstimatorConfig
 from hvla.modules import HealthEstimator
-from hvla.trainers.estimator import (
-    error_by_joint,
-    error_by_motion,
-    estimate,
-    fit,
-    onset_lag_summary,
-    onset_lags,
-    plot_onsets,
-    record_frames,
-)
+from hvla.trainers.estimator import estimate, fit, held, plot_onsets, record_frames, write_estimate_report
 
 
 def main(config: TrainEstimatorConfig) -> None:
@@ -61,29 +53,25 @@ def main(config: TrainEstimatorConfig) -> None:
     )
 
     report = config.output / "report"
-    report.mkdir(parents=True, exist_ok=True)
     estimates = estimate(estimator, held_out)
+    measured = {"the estimate": (report, estimates)}
+    if config.latch is not None:
+        measured[f"the estimate held by HealthLatch({config.latch})"] = (report / "held", held(held_out, estimates, config.latch))
+    reports = {name: write_estimate_report(held_out, values, folder) for name, (folder, values) in measured.items()}
+    for name, tables in reports.items():
+        per_joint = tables["per_joint_error"]
+        for rows in ("degraded", "healthy"):
+            mae = per_joint[per_joint["weakness_bin"] == rows].set_index("joint")["mae"]
+            print(f"{name}: steady-state MAE per joint, {rows} frames (held out):", " ".join(f"J{j} {e:.3f}" for j, e in mae.items()))
+        print(tables["onset_lag_summary"].round(2).to_string(index=False))
+    print(reports["the estimate"]["error_by_motion"].round(3).to_string(index=False))
     pd.DataFrame({"step": range(1, len(losses) + 1), "loss": losses}).to_csv(report / "loss.csv", index=False)
-    per_joint = error_by_joint(held_out, estimates)
-    per_joint.to_csv(report / "per_joint_error.csv", index=False)
-    lags = onset_lags(held_out, estimates)
-    lags.to_csv(report / "onset_lags.csv", index=False)
-    lag_summary = onset_lag_summary(lags)
-    lag_summary.to_csv(report / "onset_lag_summary.csv", index=False)
-    motion = error_by_motion(held_out, estimates)
-    motion.to_csv(report / "error_by_motion.csv", index=False)
-    plot = plot_onsets(held_out, estimates, report / "onset_plot.png")
     onset_plan = config.policy_onset_plan()
     if onset_plan:
         acting = ProprioEpisodes(config.estimator.window, config.policy, config.env, health_estimator=config.output / "model")
         played = record_frames(onset_plan, acting, config.workers, config.output, progress=True)
         plot_onsets(played, estimate(estimator, played), report / "policy_onset_plot.png", examples=len(onset_plan))
-    for rows in ("degraded", "healthy"):
-        mae = per_joint[per_joint["weakness_bin"] == rows].set_index("joint")["mae"]
-        print(f"steady-state MAE per joint, {rows} frames (held out):", " ".join(f"J{j} {e:.3f}" for j, e in mae.items()))
-    print(lag_summary.round(2).to_string(index=False))
-    print(motion.round(3).to_string(index=False))
-    print(f"report in {report} (onset plot {plot}); {time.perf_counter() - start:.0f} s in all")
+    print(f"report in {report}; {time.perf_counter() - start:.0f} s in all")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Tests of the health estimator: its env window, fitting, bad inputs, the key-configured policy and the evaluator's agent."""
 
 import dataclasses
+import runpy
+from pathlib import Path
 
 import pytest
 import torch
@@ -19,7 +21,7 @@ from hvla.evaluation.runner import EpisodeRunner
 from hvla.health import health_from_weakness
 from hvla.keys import HEALTH_ESTIMATE_KEY, HEALTH_KEY, PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
 from hvla.modules import HealthConditionedVLA, HealthEstimator, HealthEstimatorConfig, HealthLatch
-from hvla.trainers.estimator import FitConfig, estimate, fit, onset_lags, record_frames
+from hvla.trainers.estimator import FitConfig, estimate, fit, held, onset_lags, record_frames
 
 WINDOW = 6
 ONSET = 20
@@ -193,6 +195,17 @@ def test_the_latch_holds_a_lasting_weakness_ignores_a_brief_one_and_forgets_at_a
     assert again[:, 0].tolist() == pytest.approx([0.3, 0.3, 1.0, 1.0])  # a new episode starts healthy
 
 
+def test_held_replays_the_latch_over_recorded_episodes_in_step_order():
+    # Two episodes of 3 and 2 frames: J1 weak for 2 steps in the first; the second starts healthy again.
+    frames = TensorDict(episode=torch.tensor([0, 0, 0, 1, 1]), step=torch.tensor([1, 2, 3, 1, 2]), batch_size=[5])
+    estimates = torch.ones(5, 7)
+    estimates[[1, 2], WEAK_JOINT] = torch.tensor([0.4, 0.3])
+    estimates[3, WEAK_JOINT] = 0.9
+    out = held(frames, estimates, confirm_steps=2)[:, WEAK_JOINT]
+    assert out.tolist() == pytest.approx([1.0, 1.0, 0.4, 1.0, 1.0])
+    assert held(frames, estimates, confirm_steps=1)[:, WEAK_JOINT].tolist() == pytest.approx([1.0, 0.4, 0.3, 0.9, 0.9])
+
+
 def test_the_latch_refuses_bad_settings_and_needs_episode_starts():
     with pytest.raises(ValueError, match="confirm_steps must be >= 1"):
         HealthLatch(confirm_steps=0)
@@ -242,6 +255,7 @@ def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_es
         (TrainEstimatorConfig, ["--fit.steps", "0"], "--fit.steps must be >= 1"),
         (TrainEstimatorConfig, ["--policy", "nowhere"], "--policy nowhere: no checkpoint there"),
         (TrainEstimatorConfig, ["--estimator.window", "1"], "window must be >= 2"),
+        (TrainEstimatorConfig, ["--latch", "0"], "--latch must be >= 1"),
         (
             EvaluateConfig,
             ["--checkpoint", "[checkpoints/health_residual_dagger]", "--health", "[estimated]"],
@@ -255,3 +269,14 @@ def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_es
 def test_bad_flags_stop_at_parse_time(config_class, args, message):
     with pytest.raises(SystemExit, match=message):
         parse_config(config_class, args)
+
+
+def test_the_recipe_writes_the_estimator_and_both_reports(tmp_path):
+    flags = ["--episodes", "2", "--validation_episodes", "2", "--fit.steps", "3", "--latch", "2",
+             "--estimator.window", str(WINDOW), "--health.healthy_probability", "0", "--health.onset_probability", "1",
+             "--output", str(tmp_path)]
+    main = runpy.run_path(str(Path(__file__).parents[1] / "recipes" / "train_estimator.py"))["main"]
+    main(parse_config(TrainEstimatorConfig, flags))
+    assert HealthEstimator.from_pretrained(tmp_path / "model").config.window == WINDOW
+    for folder in (tmp_path / "report", tmp_path / "report" / "held"):
+        assert {"per_joint_error.csv", "onset_lags.csv", "onset_plot.png"} <= {path.name for path in folder.iterdir()}

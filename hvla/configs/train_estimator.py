@@ -49,6 +49,8 @@ class TrainEstimatorConfig:
     # --policy only: held-out onset episodes it then plays acting on the new estimate, drawn in report/policy_onset_plot.png.
     onset_examples: int = 4
     estimator: HealthEstimatorConfig = field(default_factory=HealthEstimatorConfig)
+    # Also measure the estimate as a HealthLatch of this many confirm steps holds it (report/held; null: not).
+    latch: int | None = None
     fit: FitConfig = field(default_factory=FitConfig)
     # Processes playing episodes.
     workers: int = 1
@@ -63,6 +65,7 @@ class TrainEstimatorConfig:
         )
         require(0.0 <= self.policy_share <= 1.0, f"--policy_share must lie in [0, 1], got {self.policy_share}")
         require(self.onset_examples >= 0, f"--onset_examples must be >= 0, got {self.onset_examples}")
+        require(self.latch is None or self.latch >= 1, f"--latch must be >= 1 confirm steps, got {self.latch}")
         require(self.policy is None or (self.policy / "config.json").is_file(), f"--policy {self.policy}: no checkpoint there")
         for name in ("steps", "batch_size"):
             require(getattr(self.fit, name) >= 1, f"--fit.{name} must be >= 1, got {getattr(self.fit, name)}")

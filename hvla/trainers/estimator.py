@@ -21,8 +21,8 @@ from tqdm import tqdm
 from hvla.agents.episodes import EpisodeJob, EpisodeRunnerFactory, EpisodeStart, play_job
 from hvla.evaluation.executors import make_executor, run_jobs
 from hvla.health import NUM_JOINTS
-from hvla.keys import HEALTH_KEY, PROPRIO_WINDOW_KEY
-from hvla.modules import HealthEstimator
+from hvla.keys import HEALTH_ESTIMATE_KEY, HEALTH_KEY, PROPRIO_WINDOW_KEY
+from hvla.modules import HealthEstimator, HealthLatch
 
 #: Steps after an episode's start or an onset before its frames count as steady state.
 SETTLE_STEPS = 20
@@ -104,6 +104,21 @@ def fit(estimator: HealthEstimator, frames: TensorDict, config: FitConfig = FitC
 def estimate(estimator: HealthEstimator, frames: TensorDict, batch_size: int = 4096) -> torch.Tensor:
     """The estimate [N, 7] of every frame."""
     return torch.cat([estimator.net(frames["window"][i : i + batch_size]) for i in range(0, len(frames), batch_size)])
+
+
+@torch.no_grad()
+def held(frames: TensorDict, estimates: torch.Tensor, confirm_steps: int) -> torch.Tensor:
+    """``estimates`` [N, 7] as a :class:`~hvla.modules.HealthLatch` of ``confirm_steps`` passes them on,
+    each episode of ``frames`` stepped in order (its frames are consecutive, one per step)."""
+    episodes, row = torch.unique_consecutive(frames["episode"], return_inverse=True)
+    step = frames["step"] - frames["step"][torch.searchsorted(row, row, side="left")]  # 0 at each episode's first frame
+    padded = estimates.new_ones(len(episodes), int(step.max()) + 1, NUM_JOINTS)
+    padded[row, step] = estimates
+    latch, out = HealthLatch(confirm_steps), torch.empty_like(padded)
+    for t in range(padded.shape[1]):
+        inputs = TensorDict({HEALTH_ESTIMATE_KEY: padded[:, t], "is_init": torch.full((len(episodes), 1), t == 0)}, [len(episodes)])
+        out[:, t] = latch(inputs)[HEALTH_ESTIMATE_KEY]
+    return out[row, step]
 
 
 def _long_table(frames: TensorDict, estimates: torch.Tensor) -> pd.DataFrame:
@@ -225,3 +240,19 @@ def plot_onsets(frames: TensorDict, estimates: torch.Tensor, path: Path, example
     figure.savefig(path, dpi=100)
     plt.close(figure)
     return path
+
+
+def write_estimate_report(frames: TensorDict, estimates: torch.Tensor, folder: Path) -> dict[str, pd.DataFrame]:
+    """The measures of ``estimates`` on ``frames`` as CSVs and the onset plot under ``folder``; the tables by file stem."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lags = onset_lags(frames, estimates)
+    tables = {
+        "per_joint_error": error_by_joint(frames, estimates),
+        "onset_lags": lags,
+        "onset_lag_summary": onset_lag_summary(lags),
+        "error_by_motion": error_by_motion(frames, estimates),
+    }
+    for stem, table in tables.items():
+        table.to_csv(folder / f"{stem}.csv", index=False)
+    plot_onsets(frames, estimates, folder / "onset_plot.png")
+    return tables
