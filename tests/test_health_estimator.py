@@ -280,3 +280,10 @@ def test_the_recipe_writes_the_estimator_and_both_reports(tmp_path):
     assert HealthEstimator.from_pretrained(tmp_path / "model").config.window == WINDOW
     for folder in (tmp_path / "report", tmp_path / "report" / "held"):
         assert {"per_joint_error.csv", "onset_lags.csv", "onset_plot.png"} <= {path.name for path in folder.iterdir()}
+
+
+def test_the_shipped_estimator_loads_verified_and_fills_the_estimate_key():
+    estimator = HealthEstimator.from_pretrained(Path(__file__).parents[1] / "checkpoints" / "health_estimator")
+    window = torch.zeros(3, estimator.config.window, PROPRIO_FRAME_DIM)
+    estimate = estimator(TensorDict({PROPRIO_WINDOW_KEY: window}, [3]))[HEALTH_ESTIMATE_KEY]
+    assert estimate.shape == (3, 7) and estimate.ge(0).all() and estimate.le(1).all()

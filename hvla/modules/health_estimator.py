@@ -7,9 +7,9 @@ env (joint angles and velocities, end-effector state, the executed actions) and 
 ``("observation", "health_estimate")`` [7] in [0, 1]. Put it before a policy built with
 ``health_key=HEALTH_ESTIMATE_KEY`` to act on the estimate instead of the truth::
 
-    estimator = HealthEstimator.from_pretrained("outputs/estimator/model")
+    estimator = HealthEstimator.from_pretrained("checkpoints/health_estimator")
     env = TransformedEnv(DegradedArmEnv(), Compose(estimator.env_transforms(), InitTracker()))
-    policy = HealthConditionedVLA.from_pretrained("checkpoints/health_residual_dagger", health_key=HEALTH_ESTIMATE_KEY)
+    policy = HealthConditionedVLA.from_pretrained("checkpoints/health_broad_head", health_key=HEALTH_ESTIMATE_KEY)
     actor = TensorDictSequential(estimator, ChunkedPolicy(policy))
 """
 
