@@ -173,7 +173,8 @@ def play_onset_episode(agent: CheckpointAgent) -> TensorDict:
 
 
 def latched(latch: HealthLatch, estimates: list[list[float]], starts: set[int] = frozenset({0})) -> torch.Tensor:
-    """The latch's output for one row's estimates of J1 step by step (the other joints healthy), episodes starting at ``starts``."""
+    """The latch's J1 output step by step, given each step's J1 estimate per row (the other joints healthy) and
+    the steps where episodes start."""
     outputs = []
     for step, value in enumerate(estimates):
         estimate = torch.ones(len(value), 7)
@@ -187,10 +188,10 @@ def test_the_latch_holds_a_lasting_weakness_ignores_a_brief_one_and_forgets_at_a
     # Row 0: a two-step false alarm, then a weakness that lasts three steps and fades from the estimate.
     # Row 1: healthy throughout.
     raw = [[1.0, 1.0], [0.2, 1.0], [0.2, 1.0], [1.0, 1.0], [0.5, 1.0], [0.4, 1.0], [0.5, 1.0], [1.0, 1.0], [1.0, 1.0]]
-    held = latched(HealthLatch(confirm_steps=3), raw)
-    assert held[:, 1].eq(1.0).all()
-    assert held[:6, 0].tolist() == [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # the false alarm lasted 2 steps; the weakness not yet 3
-    assert held[6:, 0].tolist() == pytest.approx([0.5, 0.5, 0.5])  # seen 3 steps in a row at <= 0.5: held after it fades
+    out = latched(HealthLatch(confirm_steps=3), raw)
+    assert out[:, 1].eq(1.0).all()
+    assert out[:6, 0].tolist() == [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # the false alarm lasted 2 steps; the weakness not yet 3
+    assert out[6:, 0].tolist() == pytest.approx([0.5, 0.5, 0.5])  # seen 3 steps in a row at <= 0.5: held after it fades
     again = latched(HealthLatch(confirm_steps=1), [[0.3], [1.0], [1.0], [1.0]], starts={0, 2})
     assert again[:, 0].tolist() == pytest.approx([0.3, 0.3, 1.0, 1.0])  # a new episode starts healthy
 
@@ -217,12 +218,12 @@ def test_a_latched_estimating_agent_is_its_own_agent_and_plays(tmp_path):
     tiny_policy().save_pretrained(tmp_path / "policy")
     small_estimator().save_pretrained(tmp_path / "estimator")
     raw = CheckpointAgent(tmp_path / "policy", "tiny-estimated", health_estimator=tmp_path / "estimator")
-    held = dataclasses.replace(raw, name="tiny-held", health_latch=4)
-    assert held.identity()["health_latch"] == 4 and "health_latch" not in raw.identity()
-    assert isinstance(held.build(None)[1], HealthLatch)
+    holding = dataclasses.replace(raw, name="tiny-held", health_latch=4)
+    assert holding.identity()["health_latch"] == 4 and "health_latch" not in raw.identity()
+    assert isinstance(holding.build(None)[1], HealthLatch)
     with pytest.raises(ValueError, match="give it a health estimator"):
         CheckpointAgent(tmp_path / "policy", health_latch=4)
-    rollout = play_onset_episode(held)
+    rollout = play_onset_episode(holding)
     assert rollout[HEALTH_ESTIMATE_KEY].diff(dim=0).le(0).all()  # the held estimate never rises within the episode
 
 

@@ -109,9 +109,9 @@ def estimate(estimator: HealthEstimator, frames: TensorDict, batch_size: int = 4
 @torch.no_grad()
 def held(frames: TensorDict, estimates: torch.Tensor, confirm_steps: int) -> torch.Tensor:
     """``estimates`` [N, 7] as a :class:`~hvla.modules.HealthLatch` of ``confirm_steps`` passes them on,
-    each episode of ``frames`` stepped in order (its frames are consecutive, one per step)."""
+    each episode of ``frames`` (:func:`frames_of`: consecutive, steps from 1) stepped in order."""
     episodes, row = torch.unique_consecutive(frames["episode"], return_inverse=True)
-    step = frames["step"] - frames["step"][torch.searchsorted(row, row, side="left")]  # 0 at each episode's first frame
+    step = frames["step"] - 1
     padded = estimates.new_ones(len(episodes), int(step.max()) + 1, NUM_JOINTS)
     padded[row, step] = estimates
     latch, out = HealthLatch(confirm_steps), torch.empty_like(padded)
