@@ -9,6 +9,8 @@ it first records healthy expert episodes from the training init states (cached u
     python recipes/pretrain.py --train.steps 9000 --train.decay_step 6000 --output outputs/pretrain_long   # extend it with a decay
     python recipes/pretrain.py --data.noisy_episodes_per_task 30 --init outputs/pretrain/model \\
         --output outputs/pretrain_dart    # warm start on clean + DART-noise demonstrations
+    python recipes/pretrain.py --data.path outputs/data/healthy_30 --data.extra_paths "[outputs/data/dart_0.15]" \\
+        --output outputs/pretrain_mixed   # beside more datasets (e.g. DART at another noise, from recipes/collect.py)
     python recipes/pretrain.py --train "include recipes/configs/train/paper.yaml" --data.path /path/to/dataset   # the paper's optimiser
     python recipes/pretrain.py --data.path /path/to/libero_spatial --data.features "include recipes/configs/features/libero.yaml" \
         --data.features.image_size 128 --eval.episodes_per_cell 0   # on LeRobot's LIBERO data (docs/data.md)
@@ -25,6 +27,7 @@ of each batch, and rank 0 alone exports and evaluates.
 import shutil
 
 import torch
+from torch.utils.data import ConcatDataset
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.agents.episodes import ExpertEpisodes
@@ -58,10 +61,11 @@ def main(config: PretrainConfig) -> None:
                 healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise, config.env),
                 data.plan(), ExpertEpisodes(backend=config.env), workers=config.workers,
             )
-            dataset = open_training_dataset(root, features=data.features)
+            datasets = [open_training_dataset(path, features=data.features) for path in (root, *data.extra_paths)]
         if config.init is None:
-            check_dataset_fits(policy, dataset)  # before its statistics are computed
-            policy.set_normalization_stats(dataset_quantile_stats(dataset))
+            check_dataset_fits(policy, datasets[0])  # before its statistics are computed
+            policy.set_normalization_stats(dataset_quantile_stats(datasets[0]))
+        dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
         result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
     if not world.is_main:
         return

@@ -87,6 +87,30 @@ def test_bc_finetune_extra_datasets_must_exist_before_anything_records(tmp_path:
         parse_config(BCFinetuneConfig, ["--data.extra_paths", f"[{dataset}, {tmp_path / 'missing'}]"])
 
 
+def test_pretrain_trains_on_its_extra_datasets_beside_the_first(tmp_path: Path, monkeypatch):
+    roots = [tmp_path / name for name in ("clean", "dart_0.15")]
+    for root in roots:
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "info.json").write_text("{}")
+    frames = {roots[0]: 5, roots[1]: 3}
+    trained = []
+
+    def train(policy, dataset, *args, **kwargs):
+        trained.append(dataset)
+        raise _Recorded
+
+    main = runpy.run_path(str(RECIPES / "pretrain.py"))["main"]
+    monkeypatch.setitem(main.__globals__, "open_training_dataset", lambda path, features: [path] * frames[path])
+    monkeypatch.setitem(main.__globals__, "train", train)
+    config = parse_config(PretrainConfig, ["--data.path", str(roots[0]), "--data.extra_paths", f"[{roots[1]}]",
+                                           "--init", str(SHIPPED_BASE), "--output", str(tmp_path / "run")])
+    with pytest.raises(_Recorded):
+        main(config)
+    assert len(trained[0]) == 8 and trained[0][7] == roots[1]
+    with pytest.raises(SystemExit, match=f"--data.extra_paths: no LeRobot dataset at {tmp_path / 'missing'}"):
+        parse_config(PretrainConfig, ["--data.extra_paths", f"[{tmp_path / 'missing'}]"])
+
+
 def test_flags_override_a_preset_field_by_field():
     config = parse_config(BCFinetuneConfig, [
         "--config_path", str(PRESETS / "bc_finetune/paper.yaml"), "--method.healthy_anchored", "true",

@@ -40,6 +40,14 @@ def require(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
+def dataset_paths(paths: tuple, flag: str) -> tuple[Path, ...]:
+    """``paths`` as Paths, each checked to hold a LeRobot dataset (its meta/info.json), before any work starts."""
+    paths = tuple(Path(path) for path in paths)
+    for path in paths:
+        require((path / "meta" / "info.json").is_file(), f"{flag}: no LeRobot dataset at {path} (no meta/info.json)")
+    return paths
+
+
 @dataclass(frozen=True)
 class RandomPlanHealth(HealthDistribution):
     """The random plan's health draws (``hvla.envs.HealthDistribution``; every field is a flag, e.g.

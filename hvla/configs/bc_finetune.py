@@ -3,7 +3,7 @@
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hvla.configs import EvalConfig, RandomPlanHealth, require
+from hvla.configs import EvalConfig, RandomPlanHealth, dataset_paths, require
 from hvla.data import FeatureMap
 from hvla.data.collection import (
     EpisodeSpec,
@@ -53,9 +53,7 @@ class FinetuneDataConfig:
     def __post_init__(self) -> None:
         require(self.path is not None or self.features == FeatureMap(),
                 "--data.features maps a dataset given with --data.path; the data recorded without it is hvla's own")
-        self.extra_paths = tuple(Path(path) for path in self.extra_paths)
-        for path in self.extra_paths:
-            require((path / "meta" / "info.json").is_file(), f"--data.extra_paths: no LeRobot dataset at {path} (no meta/info.json)")
+        self.extra_paths = dataset_paths(self.extra_paths, "--data.extra_paths")
         require(self.episodes_per_cell >= 1, f"--data.episodes_per_cell must be >= 1, got {self.episodes_per_cell}")
         require(self.healthy_per_task >= 0, f"--data.healthy_per_task must be >= 0, got {self.healthy_per_task}")
         require(0.0 <= self.execution_noise <= 1.0, f"--data.execution_noise must lie in [0, 1], got {self.execution_noise}")

@@ -3,7 +3,7 @@
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hvla.configs import EvalConfig, require
+from hvla.configs import EvalConfig, dataset_paths, require
 from hvla.data import FeatureMap
 from hvla.data.collection import EpisodeSpec, healthy_plan, with_execution_noise
 from hvla.envs import EnvBackend
@@ -17,6 +17,9 @@ class HealthyDataConfig:
 
     # A healthy LeRobot dataset (null: record one).
     path: Path | None = None
+    # More LeRobot datasets trained on beside it (read with --data.features), e.g. DART demonstrations at another
+    # noise level recorded by recipes/collect.py; a fresh model's normalisation comes from the first dataset alone.
+    extra_paths: tuple[Path, ...] = ()
     # How the dataset at --data.path reads if hvla did not record it (preset: recipes/configs/features/libero.yaml).
     features: FeatureMap = field(default_factory=FeatureMap)
     # When recording: clean demonstrations per task (init states 0..).
@@ -29,6 +32,7 @@ class HealthyDataConfig:
     def __post_init__(self) -> None:
         require(self.path is not None or self.features == FeatureMap(),
                 "--data.features maps a dataset given with --data.path; the data recorded without it is hvla's own")
+        self.extra_paths = dataset_paths(self.extra_paths, "--data.extra_paths")
         require(self.episodes_per_task >= 1, f"--data.episodes_per_task must be >= 1, got {self.episodes_per_task}")
         require(self.noisy_episodes_per_task >= 0,
                 f"--data.noisy_episodes_per_task must be >= 0, got {self.noisy_episodes_per_task}")
