@@ -27,13 +27,12 @@ of each batch, and rank 0 alone exports and evaluates.
 import shutil
 
 import torch
-from torch.utils.data import ConcatDataset
 
 import hvla  # noqa: F401  (headless rendering)
 from hvla.agents.episodes import ExpertEpisodes
 from hvla.configs import parse_config
 from hvla.configs.pretrain import PretrainConfig
-from hvla.data import dataset_quantile_stats, open_training_dataset
+from hvla.data import concat_datasets, dataset_quantile_stats, open_training_dataset
 from hvla.data.caching import healthy_data_root
 from hvla.data.collection import ensure_dataset
 from hvla.distributed import main_process_first, process_group
@@ -65,8 +64,7 @@ def main(config: PretrainConfig) -> None:
         if config.init is None:
             check_dataset_fits(policy, datasets[0])  # before its statistics are computed
             policy.set_normalization_stats(dataset_quantile_stats(datasets[0]))
-        dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
-        result = train(policy, dataset, config.train, config.output, trainable=None, logger_type=config.logger)
+        result = train(policy, concat_datasets(datasets), config.train, config.output, trainable=None, logger_type=config.logger)
     if not world.is_main:
         return
     print(f"trained {result.steps} steps, {result.losses()}; model in {result.model_dir}")

@@ -40,7 +40,7 @@ def require(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
-def dataset_paths(paths: tuple, flag: str) -> tuple[Path, ...]:
+def dataset_paths(paths: Sequence[str | Path], flag: str) -> tuple[Path, ...]:
     """``paths`` as Paths, each checked to hold a LeRobot dataset (its meta/info.json), before any work starts."""
     paths = tuple(Path(path) for path in paths)
     for path in paths:

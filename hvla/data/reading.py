@@ -3,7 +3,7 @@ of LeRobot datasets hvla did not record), DataLoader, per-episode metadata table
 
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -278,6 +278,11 @@ def keep_data_in_memory(dataset: Dataset, max_share_of_memory: float = 0.8) -> i
         reader = part._ensure_reader()
         reader._query_videos, reader._query_hf_dataset = part.in_memory.query_videos, part.in_memory.query_columns
     return sum(part.in_memory.nbytes for part in held)
+
+
+def concat_datasets(datasets: Sequence["TrainingDataset"]) -> Dataset:
+    """One dataset of ``datasets`` to train on: the only one itself, several as a ``ConcatDataset``."""
+    return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
 
 
 def dataset_parts(dataset: Dataset) -> list["TrainingDataset"]:

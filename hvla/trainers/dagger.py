@@ -15,10 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils.data import ConcatDataset
 
 from hvla.agents.episodes import ExpertLabelledEpisodes, PolicyFirstEpisodes
-from hvla.data import TrainingDataset, open_training_dataset
+from hvla.data import TrainingDataset, concat_datasets, open_training_dataset
 from hvla.data.caching import expert_labelled_data_root
 from hvla.data.collection import EpisodeSpec, ensure_dataset
 from hvla.distributed import current_world, main_process_first
@@ -86,7 +85,7 @@ def fine_tune(
     policy = HealthConditionedVLA.from_base(
         base, healthy_anchored=method.healthy_anchored, health_residual=method.health_residual
     )
-    dataset = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
+    dataset = concat_datasets(datasets)
     result = train(policy, dataset, train_config, output, trainable=method.trainable, logger_type=logger_type)
     if current_world().is_main:
         print(
