@@ -60,7 +60,10 @@ def main(config: PretrainConfig) -> None:
                 healthy_data_root(data.episodes_per_task, data.noisy_episodes_per_task, data.execution_noise, config.env),
                 data.plan(), ExpertEpisodes(backend=config.env), workers=config.workers,
             )
-            datasets = [open_training_dataset(path, features=data.features) for path in (root, *data.extra_paths)]
+            datasets = [
+                open_training_dataset(path, features=data.features, successful_only=data.successful_only)
+                for path in (root, *data.extra_paths)
+            ]
         if config.init is None:
             check_dataset_fits(policy, datasets[0])  # before its statistics are computed
             policy.set_normalization_stats(dataset_quantile_stats(datasets[0]))

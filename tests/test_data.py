@@ -23,6 +23,7 @@ from hvla.data import (
     EpisodeWriter,
     RecordingConfig,
     Source,
+    hold_out_episodes,
     keep_data_in_memory,
     load_quantile_stats,
     make_dataloader,
@@ -215,6 +216,23 @@ def test_interruption_while_saving_an_episode_keeps_earlier_ones(tmp_path, monke
     dataset = open_training_dataset(root)
     assert (dataset.num_episodes, len(dataset)) == (2, 19)
     assert dataset[18]["frame_index"].item() == 10
+
+
+def test_successful_only_reads_the_successful_episodes_and_holds_out_among_them(tmp_path):
+    root = tmp_path / "dataset"
+    record(root, [make_rollout(8, seed=0), make_rollout(9, seed=1, success=False), make_rollout(11, seed=2)])
+    assert len(open_training_dataset(root)) == 28
+    dataset = open_training_dataset(root, successful_only=True)
+    assert (dataset.num_episodes, len(dataset)) == (2, 19)
+    assert dataset[8]["episode_index"].item() == 2 and dataset[8]["frame_index"].item() == 0
+    training, validation = hold_out_episodes(ConcatDataset([dataset, dataset]), 1, seed=0)
+    assert sorted(training.indices + validation.indices) == list(range(38))
+    assert len(validation) in (8, 11)
+    assert len({item["episode_index"].item() for item in validation}) == 1
+    failed = tmp_path / "failed"
+    record(failed, [make_rollout(8, seed=0, success=False)])
+    with pytest.raises(ValueError, match="holds no successful episode"):
+        open_training_dataset(failed, successful_only=True)
 
 
 def _drop(key):

@@ -100,13 +100,20 @@ def test_pretrain_trains_on_its_extra_datasets_beside_the_first(tmp_path: Path, 
         raise _Recorded
 
     main = runpy.run_path(str(RECIPES / "pretrain.py"))["main"]
-    monkeypatch.setitem(main.__globals__, "open_training_dataset", lambda path, features: [path] * frames[path])
+    successful_only = []
+
+    def open_training_dataset(path, features, **kwargs):
+        successful_only.append(kwargs["successful_only"])
+        return [path] * frames[path]
+
+    monkeypatch.setitem(main.__globals__, "open_training_dataset", open_training_dataset)
     monkeypatch.setitem(main.__globals__, "train", train)
     config = parse_config(PretrainConfig, ["--data.path", str(roots[0]), "--data.extra_paths", f"[{roots[1]}]",
                                            "--init", str(SHIPPED_BASE), "--output", str(tmp_path / "run")])
     with pytest.raises(_Recorded):
         main(config)
     assert len(trained[0]) == 8 and trained[0][7] == roots[1]
+    assert successful_only == [True, True]  # failed demonstrations are dropped from every dataset by default
     with pytest.raises(SystemExit, match=f"--data.extra_paths: no LeRobot dataset at {tmp_path / 'missing'}"):
         parse_config(PretrainConfig, ["--data.extra_paths", f"[{tmp_path / 'missing'}]"])
 

@@ -22,6 +22,9 @@ class HealthyDataConfig:
     extra_paths: tuple[Path, ...] = ()
     # How the dataset at --data.path reads if hvla did not record it (preset: recipes/configs/features/libero.yaml).
     features: FeatureMap = field(default_factory=FeatureMap)
+    # Train only on the episodes that succeeded (meta.success), in every dataset: recipes/collect.py keeps failures
+    # unless told otherwise, and cloning a failed demonstration teaches its failure.
+    successful_only: bool = True
     # When recording: clean demonstrations per task (init states 0..).
     episodes_per_task: int = 30
     # When recording: also this many per task with DART noise on the executed actions (labels stay the expert's).

@@ -57,11 +57,14 @@ def open_training_dataset(
     chunk_size: int = CHUNK_SIZE,
     repo_id: str = DEFAULT_REPO_ID,
     features: FeatureMap | None = None,
+    successful_only: bool = False,
     **dataset_kwargs: Any,
 ) -> "TrainingDataset":
     """A local dataset whose items carry ``POLICY_FEATURES``, ``action`` (chunk_size, 7) and ``action_is_pad``.
 
-    ``features`` says how a dataset hvla did not record reads (default: hvla's own names). A dataset
+    ``features`` says how a dataset hvla did not record reads (default: hvla's own names).
+    ``successful_only`` reads only the episodes whose ``meta.success`` is true (a dataset without
+    that column reads whole; one without a successful episode is a ValueError). A dataset
     without ``observation.health`` reads as healthy (ones) and says so in one warning. Chunks are
     padded at the true episode end: LeRobot repeats the last action there and sets
     ``action_is_pad``. Raises ValueError when a feature the policy reads is missing (naming it and
@@ -104,7 +107,19 @@ def open_training_dataset(
             raise ValueError("pass either image_transforms or a FeatureMap with image_size, not both")
         dataset_kwargs["image_transforms"] = Resize((features.image_size, features.image_size), antialias=True)
     dataset_kwargs.setdefault("video_backend", video_backend())
+    if successful_only and META_SUCCESS in info.features:
+        if "episodes" in dataset_kwargs:
+            raise ValueError("pass either episodes or successful_only, not both")
+        dataset_kwargs["episodes"] = _successful_episodes(root)
     return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, features=features, **dataset_kwargs)
+
+
+def _successful_episodes(root: str | Path) -> list[int] | None:
+    """The indices of ``root``'s successful episodes; None when all are (the whole dataset reads)."""
+    success = read_episode_metadata(root)["success"]
+    if not success.any():
+        raise ValueError(f"dataset at {root} holds no successful episode ({len(success)} episodes, all failed)")
+    return None if success.all() else success.index[success].tolist()
 
 
 class TrainingDataset(LeRobotDataset):
@@ -304,15 +319,13 @@ def hold_out_episodes(dataset: Dataset, episodes: int, seed: int = 0) -> tuple[D
     parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
     ranges, offset = [], 0
     for part in parts:
-        meta = part.meta.episodes
-        if len(part) != meta["dataset_to_index"][-1] - meta["dataset_from_index"][0]:
-            raise ValueError(f"dataset at {part.root} reads a subset of its episodes; hold episodes out of the whole dataset")
-        start = meta["dataset_from_index"][0]
-        ranges += [
-            (offset + a - start, offset + b - start)
-            for a, b in zip(meta["dataset_from_index"], meta["dataset_to_index"], strict=True)
-        ]
-        offset += len(part)
+        meta, part_start = part.meta.episodes, offset
+        for episode in range(len(meta)) if part.episodes is None else sorted(part.episodes):  # items follow episode order
+            length = meta["dataset_to_index"][episode] - meta["dataset_from_index"][episode]
+            ranges.append((offset, offset + length))
+            offset += length
+        if offset - part_start != len(part):
+            raise ValueError(f"dataset at {part.root}: its episodes' lengths do not add up to its {len(part)} frames")
     if not 0 < episodes < len(ranges):
         raise ValueError(
             f"cannot hold out {episodes} of the dataset's {len(ranges)} episodes for validation: keep some to train on"
