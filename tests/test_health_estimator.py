@@ -21,7 +21,7 @@ from hvla.evaluation.runner import EpisodeRunner
 from hvla.health import health_from_weakness
 from hvla.keys import HEALTH_ESTIMATE_KEY, HEALTH_KEY, PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
 from hvla.modules import HealthConditionedVLA, HealthEstimator, HealthEstimatorConfig, HealthLatch
-from hvla.trainers.estimator import FitConfig, estimate, fit, held, onset_lags, record_frames
+from hvla.trainers.estimator import FitConfig, error_by_episode, estimate, fit, held, onset_lags, record_frames
 
 WINDOW = 6
 ONSET = 20
@@ -81,11 +81,22 @@ def test_the_estimate_moves_after_an_onset(onset_frames):
     assert list(lags["joint"]) == [WEAK_JOINT] and lags["lag"].iloc[0] <= 2 * WINDOW
 
 
+def test_the_error_by_episode_names_the_degraded_joint_of_each_episode(onset_frames):
+    estimates = torch.ones(len(onset_frames), 7)  # reads healthy throughout: off by the weakness
+    table = error_by_episode(onset_frames, estimates)
+    assert list(zip(table["episode"], table["joint"], strict=True)) == [(1, WEAK_JOINT)]  # the healthy episode has none
+    row = table.iloc[0]
+    assert row["onset"] == ONSET and row["mae"] == pytest.approx(0.8) and row["weakness"] == pytest.approx(0.8)
+
+
 @pytest.mark.parametrize(
     ("window", "message"),
     [
-        (torch.zeros(WINDOW, PROPRIO_FRAME_DIM - 1), r"must be \[\.\.\., 6, 29\].*got shape \(6, 28\)"),
-        (torch.zeros(WINDOW - 1, PROPRIO_FRAME_DIM), r"got shape \(5, 29\).*proprio_window\(6\)"),
+        (
+            torch.zeros(WINDOW, PROPRIO_FRAME_DIM - 1),
+            rf"must be \[\.\.\., 6, {PROPRIO_FRAME_DIM}\].*got shape \(6, {PROPRIO_FRAME_DIM - 1}\)",
+        ),
+        (torch.zeros(WINDOW - 1, PROPRIO_FRAME_DIM), rf"got shape \(5, {PROPRIO_FRAME_DIM}\).*proprio_window\(6\)"),
         (torch.zeros(WINDOW, PROPRIO_FRAME_DIM).index_fill(0, torch.tensor([2]), float("nan")), r"NaN or inf.*steps \[2\]"),
     ],
 )
@@ -280,7 +291,9 @@ def test_the_recipe_writes_the_estimator_and_both_reports(tmp_path):
     main(parse_config(TrainEstimatorConfig, flags))
     assert HealthEstimator.from_pretrained(tmp_path / "model").config.window == WINDOW
     for folder in (tmp_path / "report", tmp_path / "report" / "held"):
-        assert {"per_joint_error.csv", "onset_lags.csv", "onset_plot.png"} <= {path.name for path in folder.iterdir()}
+        assert {"per_joint_error.csv", "per_episode_error.csv", "onset_lags.csv", "onset_plot.png"} <= {
+            path.name for path in folder.iterdir()
+        }
 
 
 def test_the_shipped_estimator_loads_verified_and_fills_the_estimate_key():

@@ -161,6 +161,25 @@ def error_by_joint(frames: TensorDict, estimates: torch.Tensor) -> pd.DataFrame:
     return pd.concat(parts).sort_values(["joint", "weakness_bin"]).reset_index(drop=True)
 
 
+def error_by_episode(frames: TensorDict, estimates: torch.Tensor) -> pd.DataFrame:
+    """Per held-out episode and degraded joint: its weakness, onset, success, steady-state frames and mean
+    absolute error there, and how far the joint moved in them: where the per-joint error comes from."""
+    table = _long_table(frames, estimates)
+    steady = table[(table["since_change"] >= SETTLE_STEPS) & (table["health"] < 1.0)]
+    return (
+        steady.groupby(["episode", "joint"])
+        .agg(
+            weakness=("weakness", "first"),
+            onset=("onset", "first"),
+            success=("success", "first"),
+            frames=("error", "size"),
+            mae=("error", "mean"),
+            mean_excursion=("excursion", "mean"),
+        )
+        .reset_index()
+    )
+
+
 def onset_lags(frames: TensorDict, estimates: torch.Tensor, tolerance: float = ONSET_TOLERANCE) -> pd.DataFrame:
     """Per onset episode and degraded joint: the steps after the onset until the estimate first comes within
     ``tolerance`` of the truth (NaN: never before the episode ended)."""
@@ -248,6 +267,7 @@ def write_estimate_report(frames: TensorDict, estimates: torch.Tensor, folder: P
     lags = onset_lags(frames, estimates)
     tables = {
         "per_joint_error": error_by_joint(frames, estimates),
+        "per_episode_error": error_by_episode(frames, estimates),
         "onset_lags": lags,
         "onset_lag_summary": onset_lag_summary(lags),
         "error_by_motion": error_by_motion(frames, estimates),
