@@ -214,6 +214,7 @@ def test_torchrl_specs_and_vla_schema():
         assert rollout["observation", "state"].shape == (3, 8)
         assert rollout["observation", "health"].shape == (3, 7)
         assert rollout["observation", "joint_pos"].shape == rollout["observation", "joint_vel"].shape == (3, 7)
+        assert rollout["observation", "joint_torque"].shape == (3, 7)
         assert rollout[0]["language_instruction"] == "pick up the black bowl on the cookie box and place it on the plate"
     finally:
         env.close()
@@ -230,6 +231,21 @@ def test_joint_proprioception_is_the_arm_joints_in_force():
         np.testing.assert_array_equal(step["observation", "joint_vel"].numpy(), env.sim.data.qvel[:7].astype(np.float32))
         assert step["observation", "joint_vel"].abs().max() > 0.01  # the arm moved down
         assert not torch.equal(step["observation", "joint_pos"], tensordict["observation", "joint_pos"])
+    finally:
+        env.close()
+
+
+def test_joint_torque_is_the_command_that_health_then_scales():
+    health = torch.tensor([1.0, 0.5, 1.0, 0.7, 1.0, 1.0, 1.0])
+    env = DegradedArmEnv(task_id=0, cameras=(), seed=0, max_episode_steps=20, health=health.numpy())
+    try:
+        tensordict = env.reset()
+        assert tensordict["observation", "joint_torque"].eq(0).all()  # nothing commanded yet
+        tensordict["action"] = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+        commanded = env.step(tensordict)["next", "observation", "joint_torque"]
+        np.testing.assert_array_equal(commanded.numpy(), env.sim.data.ctrl[:7].astype(np.float32))
+        np.testing.assert_allclose(env.sim.data.actuator_force[:7], health.numpy() * env.sim.data.ctrl[:7], rtol=1e-6)
+        assert commanded[1].abs() > 10  # the shoulder holds the arm up against gravity
     finally:
         env.close()
 
@@ -449,7 +465,7 @@ def test_gymnasium_registration():
     try:
         obs, info = env.reset(seed=0, options={"health": health_from_weakness(2, 0.5)})
         assert obs["agentview"].shape == (32, 32, 3) and obs["health"][2] == pytest.approx(0.5)
-        assert env.observation_space.contains(obs) and obs["joint_pos"].shape == (7,)
+        assert env.observation_space.contains(obs) and obs["joint_pos"].shape == obs["joint_torque"].shape == (7,)
         assert "ramekin" in info["instruction"]
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert reward == 0.0 and not terminated and "is_success" in info

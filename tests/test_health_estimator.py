@@ -21,6 +21,7 @@ from hvla.evaluation.runner import EpisodeRunner
 from hvla.health import health_from_weakness
 from hvla.keys import HEALTH_ESTIMATE_KEY, HEALTH_KEY, PROPRIO_FRAME_DIM, PROPRIO_WINDOW_KEY
 from hvla.modules import HealthConditionedVLA, HealthEstimator, HealthEstimatorConfig, HealthLatch
+from hvla.modules.policy import write_pretrained
 from hvla.trainers.estimator import FitConfig, error_by_episode, estimate, fit, held, onset_lags, record_frames
 
 WINDOW = 6
@@ -294,6 +295,17 @@ def test_the_recipe_writes_the_estimator_and_both_reports(tmp_path):
         assert {"per_joint_error.csv", "per_episode_error.csv", "onset_lags.csv", "onset_plot.png"} <= {
             path.name for path in folder.iterdir()
         }
+
+
+def test_an_estimator_of_another_frame_is_refused_by_name(tmp_path):
+    estimator = small_estimator()
+    narrower = {  # as if saved before the frame gained the commanded torques (7 channels fewer)
+        name: tensor[: 2 * (PROPRIO_FRAME_DIM - 7)] if name.startswith("module.normalizer") else tensor
+        for name, tensor in estimator.state_dict().items()
+    }
+    write_pretrained(tmp_path, narrower, estimator.config.to_dict())
+    with pytest.raises(ValueError, match=rf"{PROPRIO_FRAME_DIM - 7}-channel frames.*has {PROPRIO_FRAME_DIM}.*train it again"):
+        HealthEstimator.from_pretrained(tmp_path)
 
 
 def test_the_shipped_estimator_loads_verified_and_fills_the_estimate_key():

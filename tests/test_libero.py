@@ -54,6 +54,8 @@ def test_libero_speaks_our_schema(env):
     robot, data = env.sim._env.env.robots[0], env.sim.data  # after the reset (a hard reset rebuilds both)
     np.testing.assert_allclose(now["observation", "joint_pos"].numpy(), data.qpos[robot._ref_joint_pos_indexes], rtol=1e-6)
     np.testing.assert_allclose(now["observation", "joint_vel"].numpy(), data.qvel[robot._ref_joint_vel_indexes], rtol=1e-6)
+    # The commanded torques are robosuite's, before health scales them in the actuators.
+    np.testing.assert_allclose(now["observation", "joint_torque"].numpy(), robot.torques, rtol=1e-6, atol=1e-6)
 
 
 def test_health_is_in_force_after_every_reset(env):

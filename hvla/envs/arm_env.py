@@ -10,7 +10,8 @@ Keys (shown for batch_size ``[]``; ``num_envs=N`` puts a leading ``[N]`` on all 
 - outputs: ``("observation", "image", <camera>)`` uint8 [3, H, W], ``("observation", "state")`` [8],
   ``("observation", "health")`` [7] (the health in force), ``("observation", "joint_pos")`` and
   ``("observation", "joint_vel")`` [7] (the arm's joint angles in rad and velocities in rad/s,
-  J0..J6; LIBERO's ``robot0_joint_pos`` / ``_vel``), ``"language_instruction"``
+  J0..J6; LIBERO's ``robot0_joint_pos`` / ``_vel``), ``("observation", "joint_torque")`` [7] (the
+  torques the controller last commanded the motors, before health scales them), ``"language_instruction"``
   (NonTensorData), ``"success"`` [1], reward [1] (1.0 on success), done / terminated (success) /
   truncated (episode limit or physics blow-up) [1];
 - input: ``"action"`` [7] in [-1, 1] (eef delta position, eef delta axis-angle, gripper -1 open / +1 close);
@@ -171,6 +172,7 @@ class DegradedArmEnv(EnvBase):
                 health=Bounded(0.0, 1.0, (*batch, NUM_JOINTS), dtype=torch.float32),
                 joint_pos=Unbounded((*batch, NUM_JOINTS), dtype=torch.float32),
                 joint_vel=Unbounded((*batch, NUM_JOINTS), dtype=torch.float32),
+                joint_torque=Unbounded((*batch, NUM_JOINTS), dtype=torch.float32),
                 shape=batch,
             ),
             language_instruction=NonTensor(shape=batch, example_data=self.sims[0].instruction_of(0)),
@@ -270,6 +272,10 @@ class DegradedArmEnv(EnvBase):
         """[num_sims, 7] float32 of the arm's joints in ``data.qpos`` or ``data.qvel`` (first in both, every backend)."""
         return torch.from_numpy(np.stack([getattr(sim.data, field)[:NUM_JOINTS] for sim in self.sims]).astype(np.float32))
 
+    def _joint_torques(self) -> torch.Tensor:
+        """[num_sims, 7] float32: the torques each controller last commanded the arm's motors."""
+        return torch.from_numpy(np.stack([sim.joint_torques() for sim in self.sims]).astype(np.float32))
+
     def _observation(self, success: np.ndarray, rendering: np.ndarray) -> TensorDict:
         """The outputs of every env; ``rendering[i]`` renders env i's cameras, else its last frames are repeated."""
         unbatch = (lambda x: x[0]) if not self.batch_size else (lambda x: x)
@@ -284,6 +290,7 @@ class DegradedArmEnv(EnvBase):
                     "health": unbatch(health),
                     "joint_pos": unbatch(self._joint_column("qpos")),
                     "joint_vel": unbatch(self._joint_column("qvel")),
+                    "joint_torque": unbatch(self._joint_torques()),
                 },
                 INSTRUCTION_KEY: instruction,
                 "success": unbatch(torch.from_numpy(success).unsqueeze(-1)),

@@ -42,6 +42,7 @@ class DegradedArmGymEnv(gym.Env):
                 "health": gym.spaces.Box(0.0, 1.0, (NUM_JOINTS,), dtype=np.float32),
                 "joint_pos": gym.spaces.Box(-np.inf, np.inf, (NUM_JOINTS,), dtype=np.float32),
                 "joint_vel": gym.spaces.Box(-np.inf, np.inf, (NUM_JOINTS,), dtype=np.float32),
+                "joint_torque": gym.spaces.Box(-np.inf, np.inf, (NUM_JOINTS,), dtype=np.float32),
             }
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
@@ -56,6 +57,7 @@ class DegradedArmGymEnv(gym.Env):
             "health": self.sim.health.astype(np.float32),
             "joint_pos": data.qpos[:NUM_JOINTS].astype(np.float32),
             "joint_vel": data.qvel[:NUM_JOINTS].astype(np.float32),
+            "joint_torque": self.sim.joint_torques().astype(np.float32),
         }
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

@@ -261,6 +261,10 @@ class LiberoSim:
             np.float32
         )
 
+    def joint_torques(self) -> np.ndarray:
+        """The torques [7] robosuite's controller last commanded the arm's motors, before health scales them."""
+        return self.data.ctrl[self._actuators].copy()
+
     def render(self, camera: str) -> np.ndarray:
         """uint8 [3, H, W], rotated 180 degrees as the LIBERO datasets and pretrained VLAs expect."""
         size = self.config.image_size

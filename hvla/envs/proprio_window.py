@@ -1,9 +1,9 @@
 """The window of the arm's recent motion that a health estimator reads, kept by env transforms.
 
 :func:`proprio_window` is ``Compose(ProprioFrame(), CatFrames(window, ...))``: each step,
-:class:`ProprioFrame` writes one frame ``PROPRIO_FRAME_KEY`` [1, 29] (joint_pos, joint_vel,
-state, and the action that led to them) and torchrl's ``CatFrames`` stacks the last ``window``
-frames into ``PROPRIO_WINDOW_KEY`` [window, 29] (the reset frame repeated at an episode's start,
+:class:`ProprioFrame` writes one frame ``PROPRIO_FRAME_KEY`` [1, 36] (joint_pos, joint_vel,
+joint_torque, state, and the action that led to them) and torchrl's ``CatFrames`` stacks the last ``window``
+frames into ``PROPRIO_WINDOW_KEY`` [window, 36] (the reset frame repeated at an episode's start,
 reset per row of a batched env). Being transforms, the window lives in the env: it works in
 ``env.rollout``, collectors and the evaluator, and every frame of a rollout carries its window.
 """
@@ -17,6 +17,7 @@ from hvla.keys import (
     ACTION_DIM,
     ACTION_KEY,
     JOINT_POS_KEY,
+    JOINT_TORQUE_KEY,
     JOINT_VEL_KEY,
     PROPRIO_FRAME_DIM,
     PROPRIO_FRAME_KEY,
@@ -25,11 +26,11 @@ from hvla.keys import (
 )
 
 #: The observed parts of a frame, in order (the action that led to them comes last).
-FRAME_OBSERVATIONS = (JOINT_POS_KEY, JOINT_VEL_KEY, STATE_KEY)
+FRAME_OBSERVATIONS = (JOINT_POS_KEY, JOINT_VEL_KEY, JOINT_TORQUE_KEY, STATE_KEY)
 
 
 class ProprioFrame(Transform):
-    """Writes ``PROPRIO_FRAME_KEY`` [1, 29]: joint_pos, joint_vel, state and the action executed to reach them.
+    """Writes ``PROPRIO_FRAME_KEY`` [1, 36]: joint_pos, joint_vel, joint_torque, state and the action executed to reach them.
 
     Ours because ``CatFrames`` stacks observations only, and the action that produced an
     observation is an input of the step, not part of its output. The action is taken on its way
@@ -66,7 +67,7 @@ class ProprioFrame(Transform):
 
 
 def proprio_window(window: int) -> Compose:
-    """The transforms that keep ``PROPRIO_WINDOW_KEY`` [window, 29]; put them first (next to the base env)."""
+    """The transforms that keep ``PROPRIO_WINDOW_KEY`` [window, 36]; put them first (next to the base env)."""
     if window < 1:
         raise ValueError(f"the proprioception window must be >= 1 steps, got {window}")
     return Compose(

@@ -3,7 +3,7 @@
 A weak motor shows in how its joint answers the commands (it sags under gravity, lags, stops
 short of a shrunken range); a joint the task leaves at rest shows nothing. The estimator reads
 the window of the last K steps that :func:`hvla.envs.proprio_window.proprio_window` keeps in the
-env (joint angles and velocities, end-effector state, the executed actions) and writes
+env (joint angles, velocities and commanded torques, end-effector state, the executed actions) and writes
 ``("observation", "health_estimate")`` [7] in [0, 1]. Put it before a policy built with
 ``health_key=HEALTH_ESTIMATE_KEY`` to act on the estimate instead of the truth::
 
@@ -36,12 +36,12 @@ _STATISTICS_ROWS = 2**24 // FEATURE_DIM // 2
 
 
 def window_features(window: torch.Tensor) -> torch.Tensor:
-    """[..., K, 29] windows -> [..., K, 58]: each frame and its change since the previous one (0 for the first)."""
+    """[..., K, F] windows -> [..., K, 2F]: each frame and its change since the previous one (0 for the first)."""
     return torch.cat([window, window.diff(dim=-2, prepend=window[..., :1, :])], dim=-1)
 
 
 class HealthEstimatorNet(nn.Module):
-    """[..., K, 29] proprioception windows -> [..., 7] health in [0, 1] (1 for the joints it does not estimate)."""
+    """[..., K, PROPRIO_FRAME_DIM] proprioception windows -> [..., 7] health in [0, 1] (1 for the joints it does not estimate)."""
 
     def __init__(self, config: HealthEstimatorConfig) -> None:
         super().__init__()
@@ -59,12 +59,12 @@ class HealthEstimatorNet(nn.Module):
         )
 
     def check_window(self, window: torch.Tensor) -> None:
-        """ValueError unless ``window`` is a finite [..., K, 29] window of this estimator's K."""
+        """ValueError unless ``window`` is a finite [..., K, PROPRIO_FRAME_DIM] window of this estimator's K."""
         expected = (self.window, PROPRIO_FRAME_DIM)
         if window.dim() < 2 or tuple(window.shape[-2:]) != expected:
             raise ValueError(
                 f"health estimator: the window must be [..., {self.window}, {PROPRIO_FRAME_DIM}] (the last {self.window} steps of "
-                f"joint_pos 7, joint_vel 7, state 8, action 7), got shape {tuple(window.shape)}: build the env with "
+                f"joint_pos 7, joint_vel 7, joint_torque 7, state 8, action 7), got shape {tuple(window.shape)}: build the env with "
                 f"proprio_window({self.window}) (HealthEstimator.env_transforms())"
             )
         finite = torch.isfinite(window)
@@ -73,7 +73,7 @@ class HealthEstimatorNet(nn.Module):
             raise ValueError(f"health estimator: the window holds NaN or inf values (at steps {steps} of {self.window})")
 
     def set_normalization(self, windows: torch.Tensor) -> None:
-        """Per-channel q01/q99 of the features of training ``windows`` [N, K, 29] (of at most
+        """Per-channel q01/q99 of the features of training ``windows`` [N, K, PROPRIO_FRAME_DIM] (of at most
         ``_STATISTICS_ROWS`` evenly spaced ones: ``torch.quantile`` takes 2**24 values at most)."""
         self.check_window(windows)
         features = window_features(windows).reshape(-1, FEATURE_DIM)
@@ -89,7 +89,7 @@ class HealthEstimatorNet(nn.Module):
 
 
 class HealthEstimator(TensorDictModule):
-    """``PROPRIO_WINDOW_KEY`` [..., K, 29] -> ``HEALTH_ESTIMATE_KEY`` [..., 7] in [0, 1] (see the module docstring)."""
+    """``PROPRIO_WINDOW_KEY`` [..., K, PROPRIO_FRAME_DIM] -> ``HEALTH_ESTIMATE_KEY`` [..., 7] in [0, 1] (see the module docstring)."""
 
     def __init__(
         self,
@@ -121,6 +121,12 @@ class HealthEstimator(TensorDictModule):
             config = HealthEstimatorConfig.from_dict(manifest["config"])
         except ValueError as err:
             raise ValueError(f"{directory} is not a health estimator checkpoint: {err}") from None
+        channels = tensors.get("module.normalizer.q01", torch.empty(FEATURE_DIM)).numel() // 2
+        if channels != PROPRIO_FRAME_DIM:
+            raise ValueError(
+                f"{directory}: an estimator of {channels}-channel frames, and this hvla's frame has {PROPRIO_FRAME_DIM} "
+                "(joint_pos, joint_vel, joint_torque, state, action): train it again with recipes/train_estimator.py"
+            )
         estimator = cls(config)
         estimator.load_state_dict(tensors)
         return estimator.eval()
