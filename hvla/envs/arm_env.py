@@ -24,7 +24,7 @@ Keys (shown for batch_size ``[]``; ``num_envs=N`` puts a leading ``[N]`` on all 
 """
 
 import importlib.util
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -268,13 +268,9 @@ class DegradedArmEnv(EnvBase):
         value = value.detach().cpu().numpy()
         return value.reshape(len(self.sims), *value.shape[len(self.batch_size) :])
 
-    def _joint_column(self, field: str) -> torch.Tensor:
-        """[num_sims, 7] float32 of the arm's joints in ``data.qpos`` or ``data.qvel`` (first in both, every backend)."""
-        return torch.from_numpy(np.stack([getattr(sim.data, field)[:NUM_JOINTS] for sim in self.sims]).astype(np.float32))
-
-    def _joint_torques(self) -> torch.Tensor:
-        """[num_sims, 7] float32: the torques each controller last commanded the arm's motors."""
-        return torch.from_numpy(np.stack([sim.joint_torques() for sim in self.sims]).astype(np.float32))
+    def _per_joint(self, read: Callable[[Simulation], np.ndarray]) -> torch.Tensor:
+        """[num_sims, 7] float32 of what ``read`` gives for each sim's arm joints."""
+        return torch.from_numpy(np.stack([read(sim) for sim in self.sims]).astype(np.float32))
 
     def _observation(self, success: np.ndarray, rendering: np.ndarray) -> TensorDict:
         """The outputs of every env; ``rendering[i]`` renders env i's cameras, else its last frames are repeated."""
@@ -288,9 +284,10 @@ class DegradedArmEnv(EnvBase):
                 "observation": {
                     "state": unbatch(torch.from_numpy(np.stack([sim.state() for sim in self.sims]))),
                     "health": unbatch(health),
-                    "joint_pos": unbatch(self._joint_column("qpos")),
-                    "joint_vel": unbatch(self._joint_column("qvel")),
-                    "joint_torque": unbatch(self._joint_torques()),
+                    # The arm's joints come first in qpos / qvel on every backend.
+                    "joint_pos": unbatch(self._per_joint(lambda sim: sim.data.qpos[:NUM_JOINTS])),
+                    "joint_vel": unbatch(self._per_joint(lambda sim: sim.data.qvel[:NUM_JOINTS])),
+                    "joint_torque": unbatch(self._per_joint(lambda sim: sim.joint_torques())),
                 },
                 INSTRUCTION_KEY: instruction,
                 "success": unbatch(torch.from_numpy(success).unsqueeze(-1)),

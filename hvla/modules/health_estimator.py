@@ -32,6 +32,8 @@ from hvla.modules.policy import read_checkpoint, write_pretrained
 
 #: Channels per step the network reads: the frame and its difference from the step before.
 FEATURE_DIM = 2 * PROPRIO_FRAME_DIM
+#: What a frame holds, for error messages.
+_FRAME_LAYOUT = "joint_pos 7, joint_vel 7, joint_torque 7, state 8, action 7"
 _STATISTICS_ROWS = 2**24 // FEATURE_DIM // 2
 
 
@@ -64,7 +66,7 @@ class HealthEstimatorNet(nn.Module):
         if window.dim() < 2 or tuple(window.shape[-2:]) != expected:
             raise ValueError(
                 f"health estimator: the window must be [..., {self.window}, {PROPRIO_FRAME_DIM}] (the last {self.window} steps of "
-                f"joint_pos 7, joint_vel 7, joint_torque 7, state 8, action 7), got shape {tuple(window.shape)}: build the env with "
+                f"{_FRAME_LAYOUT}), got shape {tuple(window.shape)}: build the env with "
                 f"proprio_window({self.window}) (HealthEstimator.env_transforms())"
             )
         finite = torch.isfinite(window)
@@ -121,11 +123,11 @@ class HealthEstimator(TensorDictModule):
             config = HealthEstimatorConfig.from_dict(manifest["config"])
         except ValueError as err:
             raise ValueError(f"{directory} is not a health estimator checkpoint: {err}") from None
-        channels = tensors.get("module.normalizer.q01", torch.empty(FEATURE_DIM)).numel() // 2
-        if channels != PROPRIO_FRAME_DIM:
+        saved = tensors.get("module.normalizer.q01")  # one statistic per feature: two per frame channel
+        if saved is not None and saved.numel() != FEATURE_DIM:
             raise ValueError(
-                f"{directory}: an estimator of {channels}-channel frames, and this hvla's frame has {PROPRIO_FRAME_DIM} "
-                "(joint_pos, joint_vel, joint_torque, state, action): train it again with recipes/train_estimator.py"
+                f"{directory}: an estimator of {saved.numel() // 2}-channel frames, and this hvla's frame has "
+                f"{PROPRIO_FRAME_DIM} ({_FRAME_LAYOUT}): train it again with recipes/train_estimator.py"
             )
         estimator = cls(config)
         estimator.load_state_dict(tensors)
