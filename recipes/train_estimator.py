@@ -3,11 +3,13 @@
     python recipes/train_estimator.py                                   # expert episodes, the defaults
     python recipes/train_estimator.py --episodes 40 --validation_episodes 10 --fit.steps 200   # a quick look
     python recipes/train_estimator.py --policy checkpoints/health_residual_dagger --policy_share 0.1
+    python recipes/train_estimator.py --policy checkpoints/health_broad_head --policy_estimator checkpoints/health_estimator
     python recipes/train_estimator.py --help                            # every setting (hvla/configs/train_estimator.py)
 
 Episodes start from random tasks and training init states under --health (single and several
 joints, continuous weakness, onsets mid-episode), played by the scripted expert (or, for
---policy_share of them, by --policy told the truth) with DART noise on the executed actions so
+--policy_share of them, by --policy told the truth, or acting on --policy_estimator's estimate:
+a DAgger round for the estimator) with DART noise on the executed actions so
 the arm moves in many directions. Each frame's label is the health in force at that frame.
 Writes the estimator to <output>/model (``HealthEstimator.from_pretrained``; ``recipes/evaluate.py
 --health "[truth, estimated=<output>/model]"`` acts on it) and, from held-out episodes on the
@@ -38,7 +40,7 @@ def main(config: TrainEstimatorConfig) -> None:
     plan, policy_episodes = config.training_plan(), config.policy_episodes
     parts = [record_frames(plan[policy_episodes:], expert, config.workers, config.output, progress=True)]
     if policy_episodes:
-        policy = ProprioEpisodes(config.estimator.window, config.policy, config.env)
+        policy = ProprioEpisodes(config.estimator.window, config.policy, config.env, health_estimator=config.policy_estimator)
         parts.append(record_frames(plan[:policy_episodes], policy, config.workers, config.output, progress=True))
     train = torch.cat(parts)
     held_out = record_frames(config.validation_plan(), expert, config.workers, config.output, progress=True)

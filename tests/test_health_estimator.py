@@ -269,6 +269,7 @@ def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_es
         (TrainEstimatorConfig, ["--policy", "nowhere"], "--policy nowhere: no checkpoint there"),
         (TrainEstimatorConfig, ["--estimator.window", "1"], "window must be >= 2"),
         (TrainEstimatorConfig, ["--latch", "0"], "--latch must be >= 1"),
+        (TrainEstimatorConfig, ["--policy_estimator", "checkpoints/health_estimator"], "--policy_estimator needs --policy"),
         (
             EvaluateConfig,
             ["--checkpoint", "[checkpoints/health_residual_dagger]", "--health", "[estimated]"],
@@ -282,6 +283,17 @@ def test_proprio_episodes_of_a_policy_acting_on_the_estimate_carry_window_and_es
 def test_bad_flags_stop_at_parse_time(config_class, args, message):
     with pytest.raises(SystemExit, match=message):
         parse_config(config_class, args)
+
+
+def test_a_policy_estimator_of_another_window_or_none_at_all_is_refused_before_recording(tmp_path):
+    small_estimator().save_pretrained(tmp_path / "estimator")
+    policy = ["--policy", "checkpoints/health_broad_head", "--policy_estimator"]
+    with pytest.raises(SystemExit, match=f"reads a {WINDOW}-step window and --estimator.window is 16"):
+        parse_config(TrainEstimatorConfig, [*policy, str(tmp_path / "estimator")])
+    with pytest.raises(SystemExit, match="no config.json"):
+        parse_config(TrainEstimatorConfig, [*policy, str(tmp_path / "nowhere")])
+    config = parse_config(TrainEstimatorConfig, [*policy, str(tmp_path / "estimator"), "--estimator.window", str(WINDOW)])
+    assert config.policy_estimator == tmp_path / "estimator"
 
 
 def test_the_recipe_writes_the_estimator_and_both_reports(tmp_path):

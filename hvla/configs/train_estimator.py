@@ -10,7 +10,7 @@ from hvla.configs import require
 from hvla.data.collection import EpisodeSpec, random_plan
 from hvla.envs import EnvBackend, HealthDistribution
 from hvla.envs.tasks import EVAL_INIT_STATES, TRAIN_INIT_STATES
-from hvla.modules import HealthEstimatorConfig
+from hvla.modules import HealthEstimator, HealthEstimatorConfig
 from hvla.trainers.estimator import FitConfig
 
 
@@ -46,6 +46,9 @@ class TrainEstimatorConfig:
     # A health-conditioned checkpoint that plays a share of the training episodes told the true health (null: the expert only).
     policy: Path | None = None
     policy_share: float = 0.1
+    # An estimator the --policy acts on instead of the truth (a DAgger round: the states a policy reaches when it
+    # acts on an estimate, labelled with the true health; its window must be --estimator.window; null: the truth).
+    policy_estimator: Path | None = None
     # --policy only: held-out onset episodes it then plays acting on the new estimate, drawn in report/policy_onset_plot.png.
     onset_examples: int = 4
     estimator: HealthEstimatorConfig = field(default_factory=HealthEstimatorConfig)
@@ -67,6 +70,17 @@ class TrainEstimatorConfig:
         require(self.onset_examples >= 0, f"--onset_examples must be >= 0, got {self.onset_examples}")
         require(self.latch is None or self.latch >= 1, f"--latch must be >= 1 confirm steps, got {self.latch}")
         require(self.policy is None or (self.policy / "config.json").is_file(), f"--policy {self.policy}: no checkpoint there")
+        if self.policy_estimator is not None:
+            require(self.policy is not None, "--policy_estimator needs --policy (the checkpoint that acts on its estimate)")
+            try:
+                acting = HealthEstimator.from_pretrained(self.policy_estimator).config
+            except (OSError, ValueError) as err:
+                raise ValueError(f"--policy_estimator {self.policy_estimator}: {err}") from None
+            require(
+                acting.window == self.estimator.window,
+                f"--policy_estimator {self.policy_estimator} reads a {acting.window}-step window and --estimator.window is "
+                f"{self.estimator.window}: the recorded window is the one both read, so give --estimator.window {acting.window}",
+            )
         for name in ("steps", "batch_size"):
             require(getattr(self.fit, name) >= 1, f"--fit.{name} must be >= 1, got {getattr(self.fit, name)}")
         require(self.fit.lr > 0, f"--fit.lr must be > 0, got {self.fit.lr}")
