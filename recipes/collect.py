@@ -6,6 +6,7 @@
     python recipes/collect.py --plan healthy --episodes_per_task 30 --recording.keep_only_successful true
     python recipes/collect.py --plan healthy --episodes_per_task 30 --execution_noise 0.3   # DART noise, expert labels
     python recipes/collect.py --policy checkpoints/base --plan healthy   # source = policy
+    python recipes/collect.py --policy checkpoints/base --expert_labels true --plan healthy   # DAgger: the expert labels
     python recipes/collect.py --env.name libero --plan healthy --recording.root outputs/data/libero_healthy   # LIBERO-Spatial
     python recipes/collect.py --help                           # every setting (hvla/configs/collect.py)
 
@@ -19,7 +20,7 @@ import sys
 import time
 
 import hvla  # noqa: F401  (headless rendering)
-from hvla.agents.episodes import ExpertEpisodes, PolicyEpisodes
+from hvla.agents.episodes import ExpertEpisodes, ExpertLabelledEpisodes, PolicyEpisodes
 from hvla.configs import parse_config
 from hvla.configs.collect import CollectConfig
 from hvla.data import EpisodeWriter, Source
@@ -30,7 +31,11 @@ def main(config: CollectConfig) -> None:
     # A `kill` (SIGTERM) unwinds like Ctrl-C, so the writer still finalizes the dataset.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     image_size = config.recording.image_size[0]
-    if config.policy is not None:
+    if config.expert_labels:
+        factory = ExpertLabelledEpisodes(config.policy, config.expert_share, not config.health_blind, image_size, config.env,
+                                         config.device, config.precision)
+        source = Source.EXPERT_LABELLED
+    elif config.policy is not None:
         factory, source = PolicyEpisodes(config.policy, image_size, config.env, config.device, config.precision), Source.POLICY
     else:
         factory, source = ExpertEpisodes(not config.health_blind, image_size, backend=config.env), Source.SCRIPTED

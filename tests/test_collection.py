@@ -228,3 +228,17 @@ def test_policy_first_expert_labelled_episodes_label_only_where_the_policy_fails
     assert (kept[SOURCE_KEY] == Source.POLICY).all() and EXECUTED_ACTION_KEY not in kept.keys()
     assert torch.equal(labelled["action"], ExpertLabelledEpisodes(SHIPPED_BASE, expert_share=0.5)()(hovered)["action"])
     assert (labelled[SOURCE_KEY] == Source.EXPERT_LABELLED).all()
+
+
+def test_collect_recipe_records_dagger_data_with_expert_labels(tmp_path, monkeypatch):
+    import runpy
+
+    from hvla.configs import parse_config
+    from hvla.configs.collect import CollectConfig
+
+    monkeypatch.setattr(CollectConfig, "build_plan", lambda self: healthy_plan(1)[:1])
+    root = tmp_path / "dagger"
+    config = parse_config(CollectConfig, ["--policy", str(SHIPPED_BASE), "--expert_labels", "true", "--plan", "healthy",
+                                          "--recording.root", str(root), "--device", "cpu"])
+    runpy.run_path(str(SHIPPED_BASE.parents[1] / "recipes" / "collect.py"))["main"](config)
+    assert read_episode_metadata(root)["source"].tolist() == ["expert_labelled"]

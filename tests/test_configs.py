@@ -60,6 +60,8 @@ FLAG_MATRIX = [
     (EvaluateConfig, [], "nothing to evaluate"),
     (EvaluateConfig, ["--expert", "[aware]", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),
     (CollectConfig, ["--policy", "checkpoints/base", "--device", "tpu"], "--device must be auto, cpu, cuda, cuda:<index> or mps"),
+    (CollectConfig, ["--expert_labels", "true"], "--expert_labels labels a policy's rollouts: give --policy too"),
+    (CollectConfig, ["--policy", "checkpoints/base", "--expert_labels", "true", "--expert_share", "1.5"], "--expert_share"),
     (EvaluateConfig, ["--expert", "[aware]", "--precision", "fp16"], "--precision must be one of"),
     (BCFinetuneConfig, ["--train.device", "cuda:x"], "--train.device must be"),
     (BCFinetuneConfig, ["--train.precision", "fp16"], "--train.precision must be one of"),

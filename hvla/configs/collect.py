@@ -44,6 +44,10 @@ class CollectConfig:
     seed: int = 0
     # Record a checkpoint's rollouts instead of the expert's.
     policy: Path | None = None
+    # --policy only: DAgger data: the checkpoint drives (the expert executes a chunk with probability
+    # --expert_share) and the expert's action labels every frame; the executed one is kept beside it.
+    expert_labels: bool = False
+    expert_share: float = 0.5
     # --policy only: where it runs (auto, cpu, cuda, cuda:<i>, mps) and at which precision (fp32, bf16).
     device: str = "auto"
     precision: str = "fp32"
@@ -65,6 +69,8 @@ class CollectConfig:
         require(self.policy is None or not self.execution_noise,
                 "--execution_noise perturbs the scripted expert's execution; it does not apply to --policy")
         require(self.policy is None or (self.policy / "config.json").is_file(), f"--policy {self.policy}: no checkpoint there")
+        require(self.policy is not None or not self.expert_labels, "--expert_labels labels a policy's rollouts: give --policy too")
+        require(0.0 <= self.expert_share <= 1.0, f"--expert_share is a probability, got {self.expert_share}")
         check_device_flags(self.device, self.precision, "")
         height, width = self.recording.image_size
         require(height == width, f"--recording.image_size must be square, got {list(self.recording.image_size)}")
