@@ -21,11 +21,10 @@ from torchrl.envs import Compose, EnvBase, ExcludeTransform, InitTracker, MultiA
 
 from hvla.envs.arm_env import DegradedArmEnv
 from hvla.envs.health_transforms import HealthDistribution, HealthDraw, HealthSampler, RandomHealth
-from hvla.envs.sim import TARGET_BOWL
 from hvla.envs.tasks import NUM_TASKS, TRAIN_INIT_STATES, check_init_states
 from hvla.keys import CHUNK_SIZE, INSTRUCTION_KEY
 
-#: [.., 7]: target bowl xyz, plate xyz (world, metres), episode progress (elapsed / limit).
+#: [.., 7]: the target object's xyz, its support's (the plate) xyz (world, metres), episode progress (elapsed / limit).
 PRIVILEGED_STATE_KEY = ("privileged", "state")
 PRIVILEGED_STATE_DIM = 7
 
@@ -87,7 +86,8 @@ class EpisodeStarts(HealthSampler):
 
 
 class PrivilegedState(Transform):
-    """Writes ``PRIVILEGED_STATE_KEY`` from the base env's simulation (for the critic and the shaping)."""
+    """Writes ``PRIVILEGED_STATE_KEY`` from the base env's simulation, its ``target_body`` and ``plate_body`` (on
+    either backend), for the critic, the shaping and :mod:`hvla.evaluation.outcomes`."""
 
     def __init__(self) -> None:
         super().__init__(in_keys=[], out_keys=[PRIVILEGED_STATE_KEY])
@@ -95,8 +95,12 @@ class PrivilegedState(Transform):
     def _read(self) -> torch.Tensor:
         env: DegradedArmEnv = self.parent.base_env
         progress = np.atleast_1d(env.elapsed_steps) / env.max_episode_steps
+        for sim in env.sims:
+            if sim.target_body is None or sim.plate_body is None:
+                raise ValueError(f"PrivilegedState needs a pick-and-place task (a target and a support body); "
+                                 f"task {sim.task_id} of this backend has none")
         rows = [
-            [*sim.data.body(TARGET_BOWL).xpos, *sim.data.body("plate").xpos, p] for sim, p in zip(env.sims, progress, strict=True)
+            [*sim.data.xpos[sim.target_body], *sim.data.xpos[sim.plate_body], p] for sim, p in zip(env.sims, progress, strict=True)
         ]
         return torch.tensor(rows, dtype=torch.float32).reshape(*env.batch_size, PRIVILEGED_STATE_DIM)
 

@@ -8,6 +8,7 @@ between jobs of the same agent, so a process pool or Ray worker builds them once
 import atexit
 import contextlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import torch
 from lerobot.utils.io_utils import write_video
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
 from hvla.agents.episodes import play
 from hvla.envs import DegradedArmEnv, EnvBackend, FailureOnset
@@ -47,9 +48,18 @@ class EpisodeRunner:
     live as long as the runner (dropping a TorchRL wrapper closes the env it wraps).
     """
 
-    def __init__(self, agent: Agent, max_episode_steps: int, backend: EnvBackend = EnvBackend()) -> None:
+    def __init__(
+        self,
+        agent: Agent,
+        max_episode_steps: int,
+        backend: EnvBackend = EnvBackend(),
+        observers: Callable[[], list[Transform]] = list,
+    ) -> None:
+        """``observers`` makes the transforms that add what the agent does not read to every rollout
+        (e.g. ``PrivilegedState`` for :mod:`~hvla.evaluation.outcomes`), one set per env view."""
         torch.set_num_threads(1)  # one core per worker: parallelism comes from workers
         self.agent, self.max_episode_steps, self.backend = agent, max_episode_steps, backend
+        self.observers = observers
         self._bases: dict[tuple, tuple[DegradedArmEnv, TensorDictModuleBase | None]] = {}
         self._views: dict[tuple, TransformedEnv] = {}
 
@@ -73,7 +83,7 @@ class EpisodeRunner:
         condition = episode.condition
         view_key = (base_key, None if condition.onset_step is None else (condition.health, condition.onset_step))
         if view_key not in self._views:
-            transforms = [*self.agent.env_transforms(), InitTracker()]
+            transforms = [*self.agent.env_transforms(), *self.observers(), InitTracker()]
             if condition.onset_step is not None:
                 transforms.insert(-1, FailureOnset(after=condition.health, onset_step=condition.onset_step))
             self._views[view_key] = TransformedEnv(base, Compose(*transforms))
