@@ -40,7 +40,7 @@ def main(config: FailureModesConfig) -> None:
     table = pd.DataFrame(rows)
     config.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(config.out, index=False)
-    counts = pd.crosstab(table["task"], pd.Categorical(table["outcome"], categories=OUTCOMES), dropna=False)
+    counts = pd.crosstab(table["task"], pd.Categorical(table["outcome"], categories=OUTCOMES), colnames=["outcome"], dropna=False)
     print(f"\n{agent.describe()}: outcomes per task ({len(table)} episodes; rows in {config.out})")
     print(counts.to_string())
 
