@@ -13,6 +13,8 @@ the support, held elsewhere, left on the support). One process; prints the count
 writes one row per episode to ``--out``.
 """
 
+from dataclasses import asdict
+
 import pandas as pd
 
 import hvla  # noqa: F401  (headless rendering)
@@ -33,7 +35,7 @@ def main(config: FailureModesConfig) -> None:
         for episode in episodes:
             outcome = episode_outcome(runner.rollout(episode))
             rows.append({"task": episode.task_id, "condition": episode.condition.name, "init_state": episode.init_state_id,
-                         "seed": episode.seed, **outcome.as_dict()})
+                         "seed": episode.seed, **asdict(outcome)})
             print(f"task {episode.task_id} {episode.condition.name} init state {episode.init_state_id}: {outcome.outcome}", flush=True)
     finally:
         runner.close()

@@ -1,6 +1,7 @@
 """Collection plans and the resumable collector."""
 
 import json
+import runpy
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,8 @@ from hvla.agents.episodes import (
     play,
 )
 from hvla.agents.expert import ExpertPolicy
+from hvla.configs import parse_config
+from hvla.configs.collect import CollectConfig
 from hvla.data import EpisodeWriter, RecordingConfig, Source, read_episode_metadata
 from hvla.data.collection import (
     EpisodeSpec,
@@ -231,11 +234,6 @@ def test_policy_first_expert_labelled_episodes_label_only_where_the_policy_fails
 
 
 def test_collect_recipe_records_dagger_data_with_expert_labels(tmp_path, monkeypatch):
-    import runpy
-
-    from hvla.configs import parse_config
-    from hvla.configs.collect import CollectConfig
-
     monkeypatch.setattr(CollectConfig, "build_plan", lambda self: healthy_plan(1)[:1])
     root = tmp_path / "dagger"
     config = parse_config(CollectConfig, ["--policy", str(SHIPPED_BASE), "--expert_labels", "true", "--plan", "healthy",

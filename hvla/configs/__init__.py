@@ -17,7 +17,7 @@ from draccus.utils import DecodingError, ParsingError
 
 from hvla.devices import check_device_flags
 from hvla.envs.health_transforms import HealthDistribution
-from hvla.envs.tasks import INIT_STATES_PER_TASK, check_init_states
+from hvla.envs.tasks import INIT_STATES_PER_TASK, NUM_TASKS, check_init_states
 from hvla.evaluation.agents import CheckpointAgent
 from hvla.evaluation.grid import cell_init_states
 from hvla.health import NUM_JOINTS
@@ -38,6 +38,23 @@ def require(condition: bool, message: str) -> None:
     """Raise ValueError with ``message`` (which names the flag and its allowed values) unless ``condition``."""
     if not condition:
         raise ValueError(message)
+
+
+def check_episode_selection(
+    tasks: Sequence[int], joints: Sequence[int], levels: Sequence[float], episodes: int, first_init_state: int,
+    max_episode_steps: int,
+) -> None:
+    """The tasks, degraded joints, weakness levels, episodes per cell and init states of a grid of episodes
+    (``--tasks``, ``--joints``, ``--levels``, ``--episodes``, ``--first_init_state``, ``--max_episode_steps``)."""
+    bad_tasks = [t for t in tasks if t not in range(NUM_TASKS)]
+    require(bool(tasks) and not bad_tasks, f"--tasks must lie in 0..{NUM_TASKS - 1}, got {list(tasks)}")
+    bad_joints = [j for j in joints if j not in range(NUM_JOINTS)]
+    require(not bad_joints, f"--joints must lie in 0..{NUM_JOINTS - 1}, got {bad_joints}")
+    require(all(0 < w <= 1 for w in levels), f"--levels must lie in (0, 1], got {list(levels)}")
+    for name, value in (("episodes", episodes), ("max_episode_steps", max_episode_steps)):
+        require(value >= 1, f"--{name} must be >= 1, got {value}")
+    require(0 <= first_init_state < INIT_STATES_PER_TASK,
+            f"--first_init_state must lie in 0..{INIT_STATES_PER_TASK - 1}, got {first_init_state}")
 
 
 def dataset_paths(paths: Sequence[str | Path], flag: str) -> tuple[Path, ...]:

@@ -5,10 +5,10 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hvla.configs import require
+from hvla.configs import check_episode_selection, require
 from hvla.devices import check_device_flags
 from hvla.envs import MAX_EPISODE_STEPS, NUM_TASKS, PAPER_WEAKNESS_LEVELS, EnvBackend
-from hvla.envs.tasks import EVAL_INIT_STATES, INIT_STATES_PER_TASK
+from hvla.envs.tasks import EVAL_INIT_STATES
 from hvla.evaluation import (
     BETWEEN_LEVELS,
     EXECUTORS,
@@ -106,18 +106,13 @@ class EvaluateConfig:
             require(self.health != [TRUE_HEALTH], "--health_latch holds an estimate: give --health NAME=ESTIMATOR_DIR too")
         require(not set(self.suites) - set(SUITES), f"--suites must be among {list(SUITES)}, got {self.suites}")
         require(self.executor in EXECUTORS, f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
-        bad_tasks = [t for t in self.tasks if t not in range(NUM_TASKS)]
-        require(self.tasks and not bad_tasks, f"--tasks must lie in 0..{NUM_TASKS - 1}, got {self.tasks}")
-        bad_joints = [j for j in self.joints if j not in range(NUM_JOINTS)]
-        require(not bad_joints, f"--joints must lie in 0..{NUM_JOINTS - 1}, got {bad_joints}")
-        for name in ("levels", "between_levels"):
-            require(all(0 < w <= 1 for w in getattr(self, name)), f"--{name} must lie in (0, 1], got {getattr(self, name)}")
+        check_episode_selection(self.tasks, self.joints, self.levels, self.episodes, self.first_init_state,
+                                self.max_episode_steps)
+        require(all(0 < w <= 1 for w in self.between_levels), f"--between_levels must lie in (0, 1], got {self.between_levels}")
         require(0 < self.multi_level <= 1, f"--multi_level must lie in (0, 1], got {self.multi_level}")
         require(all(s >= 0 for s in self.onset_steps), f"--onset_steps must be >= 0, got {self.onset_steps}")
-        for name in ("episodes", "max_episode_steps", "workers", "episodes_per_job"):
+        for name in ("workers", "episodes_per_job"):
             require(getattr(self, name) >= 1, f"--{name} must be >= 1, got {getattr(self, name)}")
-        require(0 <= self.first_init_state < INIT_STATES_PER_TASK,
-                f"--first_init_state must lie in 0..{INIT_STATES_PER_TASK - 1}, got {self.first_init_state}")
         require(self.report_only or self.checkpoint or self.expert,
                 "nothing to evaluate: give --checkpoint and/or --expert (or --report_only true)")
         self.submitit_options()

@@ -95,16 +95,16 @@ class PrivilegedState(Transform):
     def _read(self) -> torch.Tensor:
         env: DegradedArmEnv = self.parent.base_env
         progress = np.atleast_1d(env.elapsed_steps) / env.max_episode_steps
-        for sim in env.sims:
-            if sim.target_body is None or sim.plate_body is None:
-                raise ValueError(f"PrivilegedState needs a pick-and-place task (a target and a support body); "
-                                 f"task {sim.task_id} of this backend has none")
         rows = [
             [*sim.data.xpos[sim.target_body], *sim.data.xpos[sim.plate_body], p] for sim, p in zip(env.sims, progress, strict=True)
         ]
         return torch.tensor(rows, dtype=torch.float32).reshape(*env.batch_size, PRIVILEGED_STATE_DIM)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        for sim in self.parent.base_env.sims:
+            if sim.target_body is None or sim.plate_body is None:
+                raise ValueError(f"PrivilegedState needs a pick-and-place task (a target and a support body); "
+                                 f"task {sim.task_id} of this backend has none")
         return tensordict_reset.set(PRIVILEGED_STATE_KEY, self._read())
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:

@@ -15,7 +15,7 @@ at every step) and the observation state (the hand's position) and names what ha
   the rim).
 """
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 from tensordict import TensorDictBase
@@ -45,9 +45,6 @@ class EpisodeOutcome:
     object_to_support_xy_m: float
     object_above_support_m: float
     hand_to_object_m: float
-
-    def as_dict(self) -> dict[str, str | float]:
-        return asdict(self)
 
 
 def episode_outcome(rollout: TensorDictBase) -> EpisodeOutcome:
