@@ -82,19 +82,20 @@ def main(config: BCFinetuneConfig) -> None:
                 if config.data.policy_first else ExpertEpisodes(backend=config.env),
                 workers=config.workers,
             )
-            dataset = open_training_dataset(data, features=config.data.features)
-            replay = [open_training_dataset(path, features=config.data.features) for path in config.data.extra_paths]
+            release = config.data.release
+            dataset = open_training_dataset(data, features=config.data.features, release=release)
+            replay = [open_training_dataset(path, features=config.data.features, release=release) for path in config.data.extra_paths]
             if config.data.healthy_replay_per_task:
                 replay.append(open_training_dataset(ensure_dataset(
                     healthy_data_root(config.data.healthy_replay_per_task, 0, 0.0, config.env), config.data.replay_plan(),
                     ExpertEpisodes(backend=config.env),
                     workers=config.workers,
-                )))
+                ), release=release))
         if world.is_main:
             print(describe_action_range(HealthConditionedVLA.from_pretrained(config.base), dataset, str(data)))
         result = fine_tune(config.base, [dataset, *replay], method, config.train, config.output, config.logger)
         result = dagger(config.base, dataset, config.data.clean_plan(), result, method, config.dagger, config.train,
-                        config.output, config.workers, config.logger, replay=replay, backend=config.env)
+                        config.output, config.workers, config.logger, replay=replay, backend=config.env, release=release)
     if not world.is_main:
         return
     print(f"the health-conditioned model: {result.model_dir}")

@@ -61,7 +61,7 @@ def main(config: PretrainConfig) -> None:
                 data.plan(), ExpertEpisodes(backend=config.env), workers=config.workers,
             )
             datasets = [
-                open_training_dataset(path, features=data.features, successful_only=data.successful_only)
+                open_training_dataset(path, features=data.features, successful_only=data.successful_only, release=data.release)
                 for path in (root, *data.extra_paths)
             ]
         if config.init is None:

@@ -52,6 +52,7 @@ FLAG_MATRIX = [
     (PretrainConfig, ["--train.batch_size", "0"], "--train.batch_size must be >= 1"),
     (PretrainConfig, ["--data.episodes_per_task", "31"], "--data.episodes_per_task"),
     (PretrainConfig, ["--eval.first_init_state", "0"], "--eval.first_init_state"),
+    (PretrainConfig, ["--data.release.radius", "-0.01"], "EarlierRelease needs radius >= 0"),
     (EvaluateConfig, ["--expert", "[aware]", "--max_episode_steps", "0"], "--max_episode_steps must be >= 1"),
     (EvaluateConfig, ["--expert", "[aware]", "--tasks", "[10]"], "--tasks"),
     (EvaluateConfig, ["--expert", "[aware]", "--video_cells", "[0:J9-w0.5]"], "--video_cells"),

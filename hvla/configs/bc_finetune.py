@@ -12,6 +12,7 @@ from hvla.data.collection import (
     random_plan,
     with_execution_noise,
 )
+from hvla.data.relabel import EarlierRelease
 from hvla.envs import EnvBackend
 from hvla.envs.tasks import TRAIN_INIT_STATES, check_init_states
 from hvla.trainers.bc import TrainConfig
@@ -49,6 +50,9 @@ class FinetuneDataConfig:
     # Healthy demonstrations per task (init states 0..: the base's pretraining plan, cached as pretrain.py caches it)
     # replayed in every training run and DAgger round, so a trained head keeps the healthy arm the base had (0: none).
     healthy_replay_per_task: int = 0
+    # Relabel the gripper open just before each release in every dataset, DAgger rounds' too (hvla/data/relabel.py):
+    # give the base's pretraining value, so the fine-tune does not teach back the release the base unlearned.
+    release: EarlierRelease = field(default_factory=EarlierRelease)
 
     def __post_init__(self) -> None:
         require(self.path is not None or self.features == FeatureMap(),

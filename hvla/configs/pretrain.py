@@ -6,6 +6,7 @@ from pathlib import Path
 from hvla.configs import EvalConfig, dataset_paths, require
 from hvla.data import FeatureMap
 from hvla.data.collection import EpisodeSpec, healthy_plan, with_execution_noise
+from hvla.data.relabel import EarlierRelease
 from hvla.envs import EnvBackend
 from hvla.envs.tasks import check_init_states
 from hvla.trainers.bc import TrainConfig
@@ -25,6 +26,9 @@ class HealthyDataConfig:
     # Train only on the episodes that succeeded (meta.success), in every dataset: recipes/collect.py keeps failures
     # unless told otherwise, and cloning a failed demonstration teaches its failure.
     successful_only: bool = True
+    # Relabel the gripper open on the frames just before each release where the hand is already within release.radius
+    # (m, xy) and release.height (m) of its release point, in every dataset (hvla/data/relabel.py; radius 0: as recorded).
+    release: EarlierRelease = field(default_factory=EarlierRelease)
     # When recording: clean demonstrations per task (init states 0..).
     episodes_per_task: int = 30
     # When recording: also this many per task with DART noise on the executed actions (labels stay the expert's).

@@ -15,7 +15,7 @@ import torch
 from lerobot.datasets import LeRobotDataset, video_utils
 from lerobot.datasets.io_utils import load_info, load_tasks
 from lerobot.processor.rename_processor import RenameObservationsProcessorStep
-from lerobot.utils.constants import ACTION, DEFAULT_FEATURES
+from lerobot.utils.constants import ACTION, DEFAULT_FEATURES, OBS_STATE
 from tensordict import NonTensorStack, TensorDict
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 from torchvision.transforms.v2 import Resize
@@ -38,6 +38,7 @@ from hvla.data.features import (
     STEP_KEYS,
     Source,
 )
+from hvla.data.relabel import GRIPPER_DIM, GRIPPER_OPEN, EarlierRelease, earlier_release_frames
 from hvla.health import NUM_JOINTS
 from hvla.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_SIZE, INSTRUCTION_KEY
 
@@ -58,13 +59,15 @@ def open_training_dataset(
     repo_id: str = DEFAULT_REPO_ID,
     features: FeatureMap | None = None,
     successful_only: bool = False,
+    release: EarlierRelease | None = None,
     **dataset_kwargs: Any,
 ) -> "TrainingDataset":
     """A local dataset whose items carry ``POLICY_FEATURES``, ``action`` (chunk_size, 7) and ``action_is_pad``.
 
     ``features`` says how a dataset hvla did not record reads (default: hvla's own names).
     ``successful_only`` reads only the episodes whose ``meta.success`` is true (a dataset without
-    that column reads whole; one without a successful episode is a ValueError). A dataset
+    that column reads whole; one without a successful episode is a ValueError). ``release`` relabels
+    the gripper open just before each release (``hvla.data.relabel.EarlierRelease``; None: as recorded). A dataset
     without ``observation.health`` reads as healthy (ones) and says so in one warning. Chunks are
     padded at the true episode end: LeRobot repeats the last action there and sets
     ``action_is_pad``. Raises ValueError when a feature the policy reads is missing (naming it and
@@ -111,7 +114,10 @@ def open_training_dataset(
         if "episodes" in dataset_kwargs:
             raise ValueError("pass either episodes or successful_only, not both")
         dataset_kwargs["episodes"] = _successful_episodes(root)
-    return TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, features=features, **dataset_kwargs)
+    dataset = TrainingDataset(repo_id, root=root, delta_timestamps=delta_timestamps, features=features, **dataset_kwargs)
+    if release is not None and release.enabled:
+        dataset.release_earlier(release)
+    return dataset
 
 
 def _successful_episodes(root: str | Path) -> list[int] | None:
@@ -142,6 +148,9 @@ class TrainingDataset(LeRobotDataset):
         pad_renames = {f"{source}_is_pad": f"{target}_is_pad" for source, target in renames.items()}  # a chunk's mask follows it
         self._rename = RenameObservationsProcessorStep({**renames, **pad_renames})  # LeRobot's own renaming step
         self.in_memory: DataInMemory | None = None  # see keep_data_in_memory
+        # By absolute frame index: the frames whose gripper reads open (release_earlier) and their episode's last frame.
+        self._opened: torch.Tensor | None = None
+        self._episode_last: torch.Tensor | None = None
 
     def _download(self, *args: Any, **kwargs: Any) -> None:
         """Never the hub: LeRobot downloads when the local files do not load."""
@@ -156,7 +165,27 @@ class TrainingDataset(LeRobotDataset):
         item.pop(f"{ACTION_EXECUTED}_is_pad", None)
         if executed is not None:
             item[ACTION_IS_PAD_KEY] = item[ACTION_IS_PAD_KEY] | ~executed_prefix(executed.reshape(-1).to(torch.bool))
+        if self._opened is not None:
+            index = int(item["index"])
+            rows = (index + torch.arange(len(item[ACTION]))).clamp(max=int(self._episode_last[index]))
+            item[ACTION][self._opened[rows], GRIPPER_DIM] = GRIPPER_OPEN
         return item
+
+    def release_earlier(self, rule: EarlierRelease) -> int:
+        """Read the gripper open on the frames ``rule`` picks (``hvla.data.relabel``), in every chunk
+        from now on; returns how many frames that is."""
+        columns = self.hf_dataset.select_columns(["index", "episode_index"]).with_format("torch")[:]
+        index, episode = columns["index"].reshape(-1), columns["episode_index"].reshape(-1)
+        succeeded = self.column(META_SUCCESS).reshape(-1).bool() if META_SUCCESS in self.hf_dataset.column_names else None
+        frames = earlier_release_frames(self.column(ACTION), self.column(OBS_STATE)[:, :3], episode, rule, succeeded)
+        size = int(index.max()) + 1
+        self._opened = torch.zeros(size, dtype=torch.bool)
+        self._opened[index[frames]] = True
+        self._episode_last = torch.zeros(size, dtype=torch.long)
+        for value in episode.unique():
+            in_episode = index[episode == value]
+            self._episode_last[in_episode] = in_episode.max()
+        return int(frames.sum())
 
     @property
     def policy_shapes(self) -> dict[str, tuple[int, ...]]:

@@ -20,6 +20,7 @@ from hvla.agents.episodes import ExpertLabelledEpisodes, PolicyFirstEpisodes
 from hvla.data import TrainingDataset, concat_datasets, open_training_dataset
 from hvla.data.caching import expert_labelled_data_root
 from hvla.data.collection import EpisodeSpec, ensure_dataset
+from hvla.data.relabel import EarlierRelease
 from hvla.distributed import current_world, main_process_first
 from hvla.envs import EnvBackend
 from hvla.modules import HealthConditionedVLA
@@ -108,9 +109,10 @@ def dagger(
     logger_type: str = "csv",
     replay: Sequence[TrainingDataset] = (),
     backend: EnvBackend = EnvBackend(),
+    release: EarlierRelease | None = None,
 ) -> TrainResult:
     """``config.rounds`` DAgger rounds after ``first`` (the model trained on ``data`` and ``replay``), the
-    rollouts played on ``backend``; returns the last.
+    rollouts played on ``backend`` and read with ``release`` (``hvla.data.relabel``); returns the last.
 
     Every round trains on ``data``, the ``replay`` datasets (e.g. healthy demonstrations) and all rounds' rollouts.
     """
@@ -124,7 +126,7 @@ def dagger(
         episodes = PolicyFirstEpisodes(result.model_dir, fallback=labelled, **playing) if config.policy_first else labelled
         root = expert_labelled_data_root(data.root, result.model_dir, config.expert_share, config.policy_first)
         with main_process_first():
-            datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers)))
+            datasets.append(open_training_dataset(ensure_dataset(root, plan, episodes, workers=workers), release=release))
         if current_world().is_main:
             print(describe_action_range(base_model, datasets[-1], str(root)))
         result = fine_tune(base, datasets, method, train_config, output / f"dagger_round_{round_index}", logger_type)
