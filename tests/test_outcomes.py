@@ -11,8 +11,8 @@ from tensordict import TensorDict
 from hvla.configs import parse_config
 from hvla.configs.failure_modes import FailureModesConfig
 from hvla.envs.refine import PRIVILEGED_STATE_KEY
-from hvla.evaluation.outcomes import episode_outcome
-from hvla.keys import STATE_KEY
+from hvla.evaluation.outcomes import OracleRelease, episode_outcome
+from hvla.keys import ACTION_KEY, STATE_KEY
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 SUPPORT = (0.0, 0.2, 0.90)
@@ -56,6 +56,25 @@ def test_an_outcome_needs_the_privileged_state_and_one_episode():
         episode_outcome(torch.stack([rollout, rollout]))
 
 
+def test_the_oracle_release_opens_the_gripper_once_the_raised_object_is_low_over_its_support():
+    oracle = OracleRelease(radius=0.025, height=0.05)
+    oracle._reset(TensorDict(), TensorDict({PRIVILEGED_STATE_KEY: torch.tensor([*START, *SUPPORT, 0.0])}))
+    closed = torch.tensor([0.1, 0.0, -0.2, 0.0, 0.0, 0.0, 1.0])
+
+    def step(object_at):
+        tensordict = TensorDict({PRIVILEGED_STATE_KEY: torch.tensor([*object_at, *SUPPORT, 0.0]), ACTION_KEY: closed.clone()})
+        return oracle._inv_call(tensordict)[ACTION_KEY]
+
+    assert torch.equal(step((0.0, 0.2, 0.90)), closed)  # over the support but never raised: not in the hand
+    assert torch.equal(step((0.0, 0.2, 0.97)), closed)  # raised, but 7 cm above the support
+    assert torch.equal(step((0.04, 0.2, 0.93)), closed)  # low, but 4 cm off its centre
+    opened = step((0.01, 0.2, 0.93))
+    assert opened[-1] == -1.0 and torch.equal(opened[:-1], closed[:-1])
+    assert step((0.3, 0.0, 1.0))[-1] == -1.0  # open to the episode's end
+    with pytest.raises(ValueError, match="radius > 0 and height > 0"):
+        OracleRelease(radius=0.0, height=0.05)
+
+
 def test_failure_modes_recipe_names_the_experts_episodes(tmp_path):
     out = tmp_path / "outcomes.csv"
     config = parse_config(FailureModesConfig, ["--tasks", "[0]", "--episodes", "1", "--out", str(out)])
@@ -70,3 +89,5 @@ def test_failure_modes_refuses_bad_flags_before_playing():
         parse_config(FailureModesConfig, ["--agent", "nowhere"])
     with pytest.raises(SystemExit, match="--tasks"):
         parse_config(FailureModesConfig, ["--tasks", "[12]"])
+    with pytest.raises(SystemExit, match="--oracle_release_radius must be >= 0"):
+        parse_config(FailureModesConfig, ["--oracle_release_radius", "-0.02"])

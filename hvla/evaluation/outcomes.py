@@ -13,15 +13,19 @@ at every step) and the observation state (the hand's position) and names what ha
 - ``held elsewhere``: in the hand, away from the support;
 - ``left on the support``: out of the hand near the support without the goal being met (e.g. on
   the rim).
+
+:class:`OracleRelease` asks what an earlier release would give: played over it, an episode opens
+the gripper once the lifted object is low over its support, whatever the policy commands.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 from tensordict import TensorDictBase
+from torchrl.envs import Transform
 
 from hvla.envs.refine import PRIVILEGED_STATE_KEY
-from hvla.keys import STATE_KEY
+from hvla.keys import ACTION_DIM, ACTION_KEY, STATE_KEY
 
 #: How far above its start the object must rise to count as lifted (m).
 LIFTED_M = 0.03
@@ -70,3 +74,35 @@ def episode_outcome(rollout: TensorDictBase) -> EpisodeOutcome:
     else:
         outcome = "left on the support" if to_support <= NEAR_SUPPORT_M else "lost"
     return EpisodeOutcome(outcome, lift, to_support, above, to_hand)
+
+
+class OracleRelease(Transform):
+    """Opens the gripper, from the first step the object is raised (``RAISED_M``) and within ``radius``
+    (m, xy) of its support's centre and ``height`` (m) above it, to the episode's end: a diagnostic that
+    reads privileged state, so it goes over :class:`~hvla.envs.refine.PrivilegedState`, in one env."""
+
+    def __init__(self, radius: float, height: float) -> None:
+        if radius <= 0 or height <= 0:
+            raise ValueError(f"OracleRelease needs radius > 0 and height > 0 (m), got {radius} and {height}")
+        super().__init__(in_keys_inv=[ACTION_KEY], out_keys_inv=[ACTION_KEY])
+        self.radius, self.height = radius, height
+        self._start_height: float | None = None
+        self._released = False
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._start_height, self._released = float(tensordict_reset[PRIVILEGED_STATE_KEY][2]), False
+        return tensordict_reset
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict[PRIVILEGED_STATE_KEY].numpy()
+        obj, support = state[0:3], state[3:6]
+        low_over_support = np.linalg.norm(obj[:2] - support[:2]) <= self.radius and obj[2] - support[2] <= self.height
+        self._released = self._released or (obj[2] - self._start_height >= RAISED_M and bool(low_over_support))
+        if self._released:
+            action = tensordict[ACTION_KEY].clone()
+            action[..., ACTION_DIM - 1] = -1.0
+            tensordict.set(ACTION_KEY, action)
+        return tensordict
+
+    def transform_action_spec(self, action_spec):
+        return action_spec
