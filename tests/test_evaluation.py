@@ -159,6 +159,7 @@ def test_records_hold_every_episode_and_the_expert_solves_healthy_cells(tiny_run
 def test_exact_mcnemar_matches_a_hand_computation():
     assert mcnemar_exact_p(6, 0) == pytest.approx(2 / 2**6)  # all six discordant pairs one way
     assert mcnemar_exact_p(7, 2) == pytest.approx(2 * (1 + 9 + 36) / 2**9)
+    assert mcnemar_exact_p(np.int64(42), np.int64(32)) == pytest.approx(mcnemar_exact_p(42, 32))  # 2**74 overflows int64
     assert mcnemar_exact_p(3, 3) == 1.0 and mcnemar_exact_p(0, 0) == 1.0
     with pytest.raises(ValueError, match="counts must be >= 0"):
         mcnemar_exact_p(-1, 2)

@@ -55,7 +55,9 @@ def cell_summary(records: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
 
 def mcnemar_exact_p(only_model: int, only_baseline: int) -> float:
     """Two-sided exact McNemar p-value for paired successes: under "no difference" the pairs that
-    only one of the two won split Bin(only_model + only_baseline, 1/2)."""
+    only one of the two won split Bin(only_model + only_baseline, 1/2). Numpy counts (pandas sums) are
+    read as Python ints, whose powers do not overflow."""
+    only_model, only_baseline = int(only_model), int(only_baseline)
     if only_model < 0 or only_baseline < 0:
         raise ValueError(f"counts must be >= 0, got {only_model} and {only_baseline}")
     discordant = only_model + only_baseline
