@@ -15,6 +15,8 @@ it first records healthy expert episodes from the training init states (cached u
     python recipes/pretrain.py --data.path /path/to/libero_spatial --data.features "include recipes/configs/features/libero.yaml" \
         --data.features.image_size 128 --eval.episodes_per_cell 0   # on LeRobot's LIBERO data (docs/data.md)
     python recipes/pretrain.py --env.name libero --output outputs/pretrain_libero   # on LIBERO-Spatial (docs/libero.md)
+    python recipes/pretrain.py --data.path outputs/data/healthy_30 --data.release.radius 0.025 --data.release.height 0.04 \
+        --init outputs/pretrain/model --output outputs/pretrain_release   # gripper opened just before each release (docs/data.md)
     python recipes/pretrain.py --help                            # every setting (hvla/configs/pretrain.py)
     torchrun --nproc_per_node 8 recipes/pretrain.py --data.path /path/to/dataset   # DDP over 8 GPUs (docs/paper_scale.md)
 

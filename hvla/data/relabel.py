@@ -26,7 +26,9 @@ class EarlierRelease:
     """Open the gripper on the frames before a release where the hand is within ``radius`` (m, in xy)
     of where it released and within ``height`` (m) of its height (``radius`` 0: the recorded labels)."""
 
+    # How near the release point (m, in xy) a frame's hand must be to have its gripper relabelled open (0: as recorded).
     radius: float = 0.0
+    # And how near its height (m).
     height: float = 0.03
 
     def __post_init__(self) -> None:
