@@ -7,8 +7,9 @@ os.environ["HF_HUB_OFFLINE"] = "1"  # before huggingface_hub is imported: nothin
 import pytest
 import torch
 
+from hvla.agents.planner import GRIPPER_CLOSE, GRIPPER_OPEN
 from hvla.data import EpisodeMetadata, EpisodeWriter, RecordingConfig, Source, open_training_dataset
-from hvla.data.relabel import GRIPPER_CLOSE, GRIPPER_OPEN, EarlierRelease, earlier_release_frames
+from hvla.data.relabel import EarlierRelease, earlier_release_frames
 from hvla.data.synthetic import synthetic_rollout
 from hvla.keys import ACTION_KEY, CHUNK_SIZE, STATE_KEY
 

@@ -20,6 +20,7 @@ from tensordict import NonTensorStack, TensorDict
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 from torchvision.transforms.v2 import Resize
 
+from hvla.agents.planner import GRIPPER_OPEN
 from hvla.data.commits import check_finalized, recover
 from hvla.data.configuration import DEFAULT_REPO_ID, FeatureMap, video_backend
 from hvla.data.features import (
@@ -38,7 +39,7 @@ from hvla.data.features import (
     STEP_KEYS,
     Source,
 )
-from hvla.data.relabel import GRIPPER_DIM, GRIPPER_OPEN, EarlierRelease, earlier_release_frames
+from hvla.data.relabel import GRIPPER_DIM, EarlierRelease, earlier_release_frames
 from hvla.health import NUM_JOINTS
 from hvla.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_SIZE, INSTRUCTION_KEY
 

@@ -16,9 +16,8 @@ import torch
 
 from hvla.keys import ACTION_DIM
 
-#: The gripper dimension of hvla's action and its two commands.
+#: The gripper dimension of hvla's action: > 0 closes, < 0 opens (``hvla.agents.planner.GRIPPER_CLOSE`` / ``GRIPPER_OPEN``).
 GRIPPER_DIM = ACTION_DIM - 1
-GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,10 @@ import numpy as np
 from tensordict import TensorDictBase
 from torchrl.envs import Transform
 
+from hvla.agents.planner import GRIPPER_OPEN
+from hvla.data.relabel import GRIPPER_DIM
 from hvla.envs.refine import PRIVILEGED_STATE_KEY
-from hvla.keys import ACTION_DIM, ACTION_KEY, STATE_KEY
+from hvla.keys import ACTION_KEY, STATE_KEY
 
 #: How far above its start the object must rise to count as lifted (m).
 LIFTED_M = 0.03
@@ -100,9 +102,6 @@ class OracleRelease(Transform):
         self._released = self._released or (obj[2] - self._start_height >= RAISED_M and bool(low_over_support))
         if self._released:
             action = tensordict[ACTION_KEY].clone()
-            action[..., ACTION_DIM - 1] = -1.0
+            action[..., GRIPPER_DIM] = GRIPPER_OPEN
             tensordict.set(ACTION_KEY, action)
         return tensordict
-
-    def transform_action_spec(self, action_spec):
-        return action_spec
