@@ -10,7 +10,7 @@
 
 Each episode is played as evaluation plays it (the same seeds, init states and health as
 ``recipes/evaluate.py``), with ``PrivilegedState`` reading the target object and its support at
-every step; ``hvla.evaluation.outcomes`` names the outcome (success, never lifted, lost, held over
+every step; ``hvla.evaluation.outcomes`` names the outcome (success, knocked down, never lifted, lost, held over
 the support, held elsewhere, left on the support). ``--oracle_release_radius`` plays them with the
 gripper opened once the object is low over its support (``OracleRelease``): how many failures an
 earlier release would turn into successes. One process; prints the counts per task and writes one

@@ -37,6 +37,7 @@ CARRIED = (0.01, 0.2, 0.95)
 @pytest.mark.parametrize(("path", "hand", "success", "expected"), [
     ([START, CARRIED, (0.0, 0.2, 0.91)], (0.0, 0.2, 0.97), True, "success"),
     ([START, START, START], (0.0, 0.2, 1.0), False, "never lifted"),
+    ([START, (0.31, 0.0, 0.885), (0.32, 0.0, 0.88)], (0.3, 0.0, 0.95), False, "knocked down"),
     ([START, CARRIED, (0.5, 0.0, 0.90)], (0.0, 0.2, 1.0), False, "lost"),
     ([START, CARRIED, CARRIED], (0.01, 0.2, 1.01), False, "held over the support"),
     ([START, (0.3, 0.0, 1.0), (0.3, 0.0, 1.0)], (0.3, 0.0, 1.06), False, "held elsewhere"),
@@ -46,6 +47,7 @@ def test_outcomes_name_where_the_object_ended(path, hand, success, expected):
     outcome = episode_outcome(_rollout(path, hand, success))
     assert outcome.outcome == expected
     assert outcome.lift_m == pytest.approx(max(z for _, _, z in path) - path[0][2])
+    assert outcome.drop_m == pytest.approx(path[0][2] - min(z for _, _, z in path))
 
 
 def test_an_outcome_needs_the_privileged_state_and_one_episode():

@@ -5,8 +5,10 @@ with :class:`~hvla.envs.refine.PrivilegedState` (the target object's and its sup
 at every step) and the observation state (the hand's position) and names what happened:
 
 - ``success``: the task's goal was met;
-- ``never lifted``: the object never rose ``LIFTED_M`` above where it started (a missed grasp, or
-  the hand went elsewhere);
+- ``knocked down``: never lifted, and it fell ``KNOCKED_M`` below where it started (pushed off the
+  ramekin or box it stood on before the fingers closed on it);
+- ``never lifted``: the object never rose ``LIFTED_M`` above where it started, nor fell (a missed
+  grasp, or the hand went elsewhere);
 - ``lost``: it was lifted, but at the end it is out of the hand and away from the support;
 - ``held over the support``: at the end it is in the hand, within ``NEAR_SUPPORT_M`` (xy) of the
   support's centre, not set down (the placement the policy did not finish);
@@ -31,6 +33,8 @@ from hvla.keys import ACTION_KEY, STATE_KEY
 
 #: How far above its start the object must rise to count as lifted (m).
 LIFTED_M = 0.03
+#: How far below its start an object that was never lifted must fall to count as knocked down (m).
+KNOCKED_M = 0.01
 #: Within this xy distance of the support's centre the object is over the support (m).
 NEAR_SUPPORT_M = 0.10
 #: The object is in the hand at the end when within this distance of it (m) and at least ``RAISED_M``
@@ -38,7 +42,7 @@ NEAR_SUPPORT_M = 0.10
 IN_HAND_M = 0.08
 RAISED_M = 0.01
 
-OUTCOMES = ("success", "never lifted", "lost", "held over the support", "held elsewhere", "left on the support")
+OUTCOMES = ("success", "knocked down", "never lifted", "lost", "held over the support", "held elsewhere", "left on the support")
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,8 @@ class EpisodeOutcome:
     outcome: str
     #: The highest the object rose above where it started.
     lift_m: float
+    #: The furthest the object fell below where it started.
+    drop_m: float
     object_to_support_xy_m: float
     object_above_support_m: float
     hand_to_object_m: float
@@ -64,18 +70,19 @@ def episode_outcome(rollout: TensorDictBase) -> EpisodeOutcome:
     obj, support = privileged[:, 0:3], privileged[:, 3:6]
     hand = rollout["next", *STATE_KEY][-1, :3].numpy()
     lift = float(obj[:, 2].max() - obj[0, 2])
+    drop = float(obj[0, 2] - obj[:, 2].min())
     to_support = float(np.linalg.norm(obj[-1, :2] - support[-1, :2]))
     above = float(obj[-1, 2] - support[-1, 2])
     to_hand = float(np.linalg.norm(hand - obj[-1]))
     if bool(rollout["next", "success"].any()):
         outcome = "success"
     elif lift < LIFTED_M:
-        outcome = "never lifted"
+        outcome = "knocked down" if drop >= KNOCKED_M else "never lifted"
     elif to_hand <= IN_HAND_M and obj[-1, 2] - obj[0, 2] >= RAISED_M:
         outcome = "held over the support" if to_support <= NEAR_SUPPORT_M else "held elsewhere"
     else:
         outcome = "left on the support" if to_support <= NEAR_SUPPORT_M else "lost"
-    return EpisodeOutcome(outcome, lift, to_support, above, to_hand)
+    return EpisodeOutcome(outcome, lift, drop, to_support, above, to_hand)
 
 
 class OracleRelease(Transform):
